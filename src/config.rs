@@ -1,0 +1,468 @@
+//! The model configuration: one type that holds every fact about the model's geometry, classes
+//! and inference defaults. It travels inside the weights file, and every stage reads it from there.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// BEV feature maps are at 1/4 of the input resolution (the paper's fused FPN scale).
+pub const FEATURE_STRIDE: usize = 4;
+/// The backbone halves the resolution four times (1/2, 1/4, 1/8, 1/16), so the grid must divide by 16.
+pub const GRID_MULTIPLE: usize = 16;
+/// Regression outputs per thing class and BEV pixel: (α, dx, dy, log w, log l, sin 2θ, cos 2θ).
+pub const DET_OUTPUTS: usize = 7;
+
+/// Whether a class is a countable object (thing) or amorphous region (stuff).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClassKind {
+    Thing,
+    Stuff,
+}
+
+/// One known class: its name, the integer label id it has in label files, and its kind.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClassInfo {
+    pub name: String,
+    pub label_id: u32,
+    pub kind: ClassKind,
+}
+
+/// The region of interest around the sensor, in metres, in the newest sweep's sensor frame.
+/// A point is inside when `min <= v < max` on every axis.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Roi {
+    pub x: [f32; 2],
+    pub y: [f32; 2],
+    pub z: [f32; 2],
+}
+
+impl Roi {
+    pub fn contains(&self, p: [f32; 3]) -> bool {
+        p[0] >= self.x[0]
+            && p[0] < self.x[1]
+            && p[1] >= self.y[0]
+            && p[1] < self.y[1]
+            && p[2] >= self.z[0]
+            && p[2] < self.z[1]
+    }
+}
+
+/// Widths and depths of the residual FPN backbone.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BackboneConfig {
+    /// Channels of the stride-2 stem convolution (1/2 scale).
+    pub stem_width: usize,
+    /// Channels of the three stages at 1/4, 1/8 and 1/16 scale.
+    pub stage_widths: [usize; 3],
+    /// Residual blocks per stage (the first block of each stage has stride 2).
+    pub stage_blocks: [usize; 3],
+    /// C: channels of the fused 1/4-scale feature map that feeds both heads.
+    pub fpn_width: usize,
+    /// Channels of the 3×3 convolutions of the detection and embedding heads.
+    pub head_width: usize,
+    /// Number of 3×3 convolutions in each head (the paper uses four).
+    pub head_layers: usize,
+}
+
+/// Inference parameters: defaults stored with the model, overridable per session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InferenceConfig {
+    /// τ: anchors with a score below this are dropped.
+    pub score_threshold: f32,
+    /// At most this many anchors (highest scores first) enter NMS.
+    pub max_anchors: usize,
+    /// Class-agnostic NMS: an anchor whose rotated BEV box overlaps a kept one by more than this IoU is dropped.
+    pub nms_iou_threshold: f32,
+    /// k: each point is scored against the prototypes of its k nearest thing anchors (plus all stuff).
+    pub k_nearest: usize,
+    /// β of eq. (2): weight of the 3D distance against the embedding distance in DBSCAN.
+    pub beta: f32,
+    /// DBSCAN radius in the combined space of eq. (2).
+    pub dbscan_eps: f32,
+    /// DBSCAN: a point is core when at least this many points (itself included) lie within eps.
+    pub dbscan_min_points: usize,
+    /// Unknown clusters with fewer points than this are not reported as instances.
+    pub min_unknown_points: usize,
+}
+
+impl InferenceConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::InvalidArgument(m));
+        if !(0.0..=1.0).contains(&self.score_threshold) {
+            return bad(format!(
+                "score_threshold must be in [0, 1], got {}",
+                self.score_threshold
+            ));
+        }
+        if self.max_anchors == 0 {
+            return bad("max_anchors must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.nms_iou_threshold) {
+            return bad(format!(
+                "nms_iou_threshold must be in [0, 1], got {}",
+                self.nms_iou_threshold
+            ));
+        }
+        if self.k_nearest == 0 {
+            return bad("k_nearest must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.beta) {
+            return bad(format!("beta must be in [0, 1], got {}", self.beta));
+        }
+        if !(self.dbscan_eps.is_finite() && self.dbscan_eps > 0.0) {
+            return bad(format!(
+                "dbscan_eps must be finite and > 0, got {}",
+                self.dbscan_eps
+            ));
+        }
+        if self.dbscan_min_points == 0 {
+            return bad("dbscan_min_points must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Everything that defines an OSIS model. Stored as JSON in the weights file's metadata.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Preset name this config came from (informational).
+    pub name: String,
+    pub roi: Roi,
+    /// Edge of a BEV cell in metres (x and y).
+    pub voxel_size: f32,
+    /// Z: number of height bins over `roi.z`; they become input channels.
+    pub z_bins: usize,
+    /// T: number of sweeps stacked along the channels (the newest plus T−1 past ones).
+    pub sweeps: usize,
+    pub backbone: BackboneConfig,
+    /// F: dimension of the embedding space.
+    pub embedding_dim: usize,
+    /// Known classes, in class-index order: things and stuff, each with its label id.
+    pub classes: Vec<ClassInfo>,
+    /// The label id that predictions use for "unknown" in label files.
+    pub unknown_label_id: u32,
+    pub inference: InferenceConfig,
+}
+
+impl ModelConfig {
+    /// The configurations the SDK knows by name.
+    pub const PRESETS: [&'static str; 3] = ["default", "paper", "tiny"];
+
+    /// Look a preset up by name.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "default" => Ok(Self::default_preset()),
+            "paper" => Ok(Self::paper()),
+            "tiny" => Ok(Self::tiny()),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown preset `{other}`; known presets: {}",
+                Self::PRESETS.join(", ")
+            ))),
+        }
+    }
+
+    fn paper_classes() -> Vec<ClassInfo> {
+        let c = |name: &str, label_id, kind| ClassInfo {
+            name: name.into(),
+            label_id,
+            kind,
+        };
+        vec![
+            c("vehicle", 1, ClassKind::Thing),
+            c("pedestrian", 2, ClassKind::Thing),
+            c("motorbike", 3, ClassKind::Thing),
+            c("road", 10, ClassKind::Stuff),
+        ]
+    }
+
+    /// The paper's geometry: 160 × 160 × 5 m at 0.15625 m, 5 sweeps → 160 × 1024 × 1024 input.
+    pub fn paper() -> Self {
+        ModelConfig {
+            name: "paper".into(),
+            roi: Roi {
+                x: [-80.0, 80.0],
+                y: [-80.0, 80.0],
+                z: [-3.0, 2.0],
+            },
+            voxel_size: 0.15625,
+            z_bins: 32,
+            sweeps: 5,
+            backbone: BackboneConfig {
+                stem_width: 32,
+                stage_widths: [64, 128, 256],
+                stage_blocks: [2, 3, 3],
+                fpn_width: 128,
+                head_width: 128,
+                head_layers: 4,
+            },
+            embedding_dim: 16,
+            classes: Self::paper_classes(),
+            unknown_label_id: 255,
+            inference: InferenceConfig {
+                score_threshold: 0.5,
+                max_anchors: 1000,
+                nms_iou_threshold: 0.1,
+                k_nearest: 4,
+                beta: 0.5,
+                dbscan_eps: 0.5,
+                dbscan_min_points: 5,
+                min_unknown_points: 10,
+            },
+        }
+    }
+
+    /// What we ship and train on a 2-core CPU: 80 × 80 m at 0.25 m (320 × 320), 8 height bins,
+    /// 3 sweeps (24 input channels), a narrow backbone. A 0.25 m cell keeps a pedestrian
+    /// (0.5–0.7 m across) two to three cells wide at the input, and its centre within one
+    /// 1 m feature pixel; the network is about 2.3 GFLOP, so the whole pipeline can approach
+    /// 10 Hz on a CPU.
+    pub fn default_preset() -> Self {
+        ModelConfig {
+            name: "default".into(),
+            roi: Roi {
+                x: [-40.0, 40.0],
+                y: [-40.0, 40.0],
+                z: [-2.5, 1.5],
+            },
+            voxel_size: 0.25,
+            z_bins: 8,
+            sweeps: 3,
+            backbone: BackboneConfig {
+                stem_width: 24,
+                stage_widths: [32, 64, 96],
+                stage_blocks: [1, 2, 2],
+                fpn_width: 48,
+                head_width: 32,
+                head_layers: 4,
+            },
+            embedding_dim: 8,
+            classes: Self::paper_classes(),
+            unknown_label_id: 255,
+            inference: InferenceConfig {
+                score_threshold: 0.5,
+                max_anchors: 500,
+                nms_iou_threshold: 0.1,
+                k_nearest: 4,
+                beta: 0.5,
+                dbscan_eps: 0.5,
+                dbscan_min_points: 5,
+                min_unknown_points: 10,
+            },
+        }
+    }
+
+    /// A very small model (32 × 32 m at 0.5 m) for fast tests of the whole pipeline.
+    pub fn tiny() -> Self {
+        ModelConfig {
+            name: "tiny".into(),
+            roi: Roi {
+                x: [-16.0, 16.0],
+                y: [-16.0, 16.0],
+                z: [-2.5, 1.5],
+            },
+            voxel_size: 0.5,
+            z_bins: 4,
+            sweeps: 2,
+            backbone: BackboneConfig {
+                stem_width: 8,
+                stage_widths: [8, 12, 16],
+                stage_blocks: [1, 1, 1],
+                fpn_width: 8,
+                head_width: 8,
+                head_layers: 4,
+            },
+            embedding_dim: 4,
+            classes: Self::paper_classes(),
+            unknown_label_id: 255,
+            inference: InferenceConfig {
+                score_threshold: 0.5,
+                max_anchors: 200,
+                nms_iou_threshold: 0.1,
+                k_nearest: 4,
+                beta: 0.5,
+                dbscan_eps: 0.8,
+                dbscan_min_points: 3,
+                min_unknown_points: 3,
+            },
+        }
+    }
+
+    /// Parse a config from its JSON form and check it.
+    pub fn from_json(json: &str) -> Result<Self> {
+        let cfg: ModelConfig = serde_json::from_str(json)
+            .map_err(|e| Error::BadConfig(format!("config JSON does not parse: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("a ModelConfig always serialises")
+    }
+
+    /// Check every invariant the pipeline relies on.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::BadConfig(m));
+        if !(self.voxel_size.is_finite() && self.voxel_size > 0.0) {
+            return bad(format!("voxel_size must be > 0, got {}", self.voxel_size));
+        }
+        for (axis, r) in [("x", self.roi.x), ("y", self.roi.y), ("z", self.roi.z)] {
+            if !(r[0].is_finite() && r[1].is_finite() && r[0] < r[1]) {
+                return bad(format!(
+                    "roi.{axis} must be a finite range min < max, got {r:?}"
+                ));
+            }
+        }
+        for (axis, r) in [("x", self.roi.x), ("y", self.roi.y)] {
+            let cells = (r[1] - r[0]) / self.voxel_size;
+            let n = cells.round();
+            if (cells - n).abs() > 1e-3 || n < GRID_MULTIPLE as f32 {
+                return bad(format!(
+                    "roi.{axis} span {} m is not a whole number (>= {GRID_MULTIPLE}) of {} m cells",
+                    r[1] - r[0],
+                    self.voxel_size
+                ));
+            }
+            if n as usize % GRID_MULTIPLE != 0 {
+                return bad(format!(
+                    "roi.{axis} has {n} cells; the backbone needs a multiple of {GRID_MULTIPLE}"
+                ));
+            }
+        }
+        if self.z_bins == 0 || self.sweeps == 0 || self.embedding_dim == 0 {
+            return bad("z_bins, sweeps and embedding_dim must all be at least 1".into());
+        }
+        if 3 + self.embedding_dim > crate::cluster::MAX_DIM {
+            return bad(format!(
+                "embedding_dim {} is too large: DBSCAN clusters 3 + F ≤ {} dimensions",
+                self.embedding_dim,
+                crate::cluster::MAX_DIM
+            ));
+        }
+        let b = &self.backbone;
+        if b.stem_width == 0
+            || b.stage_widths.contains(&0)
+            || b.stage_blocks.contains(&0)
+            || b.fpn_width == 0
+            || b.head_width == 0
+            || b.head_layers == 0
+        {
+            return bad("backbone widths, block counts and head layers must be at least 1".into());
+        }
+        if self.num_things() == 0 {
+            return bad("the class list needs at least one thing class".into());
+        }
+        if self.num_stuff() == 0 {
+            return bad("the class list needs at least one stuff class".into());
+        }
+        let things_first = self
+            .classes
+            .iter()
+            .skip_while(|c| c.kind == ClassKind::Thing)
+            .all(|c| c.kind == ClassKind::Stuff);
+        if !things_first {
+            return bad("thing classes must come before stuff classes in the class list".into());
+        }
+        let mut ids: Vec<u32> = self.classes.iter().map(|c| c.label_id).collect();
+        ids.push(self.unknown_label_id);
+        ids.sort_unstable();
+        if ids.windows(2).any(|w| w[0] == w[1]) {
+            return bad("class label ids (and the unknown label id) must be distinct".into());
+        }
+        if ids.iter().any(|&id| id > 0xFFFF) {
+            return bad("label ids must fit in 16 bits (SemanticKITTI label files)".into());
+        }
+        self.inference
+            .validate()
+            .map_err(|e| Error::BadConfig(format!("inference defaults: {e}")))
+    }
+
+    pub fn num_things(&self) -> usize {
+        self.classes
+            .iter()
+            .filter(|c| c.kind == ClassKind::Thing)
+            .count()
+    }
+
+    pub fn num_stuff(&self) -> usize {
+        self.classes.len() - self.num_things()
+    }
+
+    /// Input grid width (cells along x).
+    pub fn grid_w(&self) -> usize {
+        ((self.roi.x[1] - self.roi.x[0]) / self.voxel_size).round() as usize
+    }
+
+    /// Input grid height (cells along y).
+    pub fn grid_h(&self) -> usize {
+        ((self.roi.y[1] - self.roi.y[0]) / self.voxel_size).round() as usize
+    }
+
+    /// Height of one z bin in metres.
+    pub fn z_step(&self) -> f32 {
+        (self.roi.z[1] - self.roi.z[0]) / self.z_bins as f32
+    }
+
+    /// Channels of the network input: T sweeps × Z bins.
+    pub fn input_channels(&self) -> usize {
+        self.sweeps * self.z_bins
+    }
+
+    /// Edge of a feature-map pixel in metres.
+    pub fn feature_cell(&self) -> f32 {
+        self.voxel_size * FEATURE_STRIDE as f32
+    }
+
+    /// Feature-map size (height, width) at 1/4 scale.
+    pub fn feature_hw(&self) -> (usize, usize) {
+        (
+            self.grid_h() / FEATURE_STRIDE,
+            self.grid_w() / FEATURE_STRIDE,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_paper_matches_the_paper() {
+        for name in ModelConfig::PRESETS {
+            ModelConfig::preset(name).unwrap().validate().unwrap();
+        }
+        let p = ModelConfig::paper();
+        assert_eq!(
+            (p.input_channels(), p.grid_h(), p.grid_w()),
+            (160, 1024, 1024)
+        );
+        assert!((p.z_step() - 0.15625).abs() < 1e-6);
+        let names: Vec<_> = p.classes.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, ["vehicle", "pedestrian", "motorbike", "road"]);
+    }
+
+    #[test]
+    fn json_round_trip() {
+        let c = ModelConfig::default_preset();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+    }
+
+    #[test]
+    fn bad_configs_are_named() {
+        let mut c = ModelConfig::default_preset();
+        c.roi.x = [-40.0, 41.0];
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("roi.x"), "{e}");
+        let mut c = ModelConfig::default_preset();
+        c.classes.retain(|c| c.kind == ClassKind::Stuff);
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("thing class"));
+        assert!(ModelConfig::preset("nope")
+            .unwrap_err()
+            .to_string()
+            .contains("known presets"));
+    }
+}

@@ -1,0 +1,353 @@
+//! Decoding the network's maps: anchors (score ≥ τ) with their object centres and boxes,
+//! class-agnostic NMS on rotated BEV boxes, thing prototypes sampled bilinearly at each kept
+//! anchor's object centre, and each point's embedding sampled trilinearly from the point branch.
+
+use rayon::prelude::*;
+
+use crate::config::{ModelConfig, DET_OUTPUTS};
+use crate::interp::{axis_weights_clamped, grid_coord};
+
+/// log-size outputs are clamped to this range before `exp` (boxes of 7 mm to 148 m).
+const LOG_SIZE_RANGE: (f32, f32) = (-5.0, 5.0);
+
+/// One detected anchor of a thing class, in metres in the newest sensor frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Anchor {
+    /// Class index (into the config's class list; things come first).
+    pub class: usize,
+    /// Anchor confidence, sigmoid(α).
+    pub score: f32,
+    /// Object centre: pixel centre + (dx, dy).
+    pub center: [f32; 2],
+    /// Box length (along `yaw`) and width.
+    pub length: f32,
+    pub width: f32,
+    /// Heading in (−π/2, π/2]: a box is symmetric under a half turn.
+    pub yaw: f32,
+}
+
+impl Anchor {
+    /// The four BEV corners, counter-clockwise.
+    pub fn corners(&self) -> [[f32; 2]; 4] {
+        let (s, c) = self.yaw.sin_cos();
+        let (hl, hw) = (self.length / 2.0, self.width / 2.0);
+        let [cx, cy] = self.center;
+        [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)]
+            .map(|(a, b)| [cx + a * c - b * s, cy + a * s + b * c])
+    }
+}
+
+/// A Gaussian prototype of eq. (1): mean μ and log variance log σ².
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prototype {
+    pub mu: Vec<f32>,
+    pub log_var: f32,
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// All anchors with score ≥ `tau`, best first, at most `max_anchors` of them.
+/// `det` is the detection map (7·things, h, w) in row-major order.
+pub fn anchors(cfg: &ModelConfig, det: &[f32], tau: f32, max_anchors: usize) -> Vec<Anchor> {
+    let (h, w) = cfg.feature_hw();
+    let hw = h * w;
+    let cell = cfg.feature_cell();
+    let things = cfg.num_things();
+    debug_assert_eq!(det.len(), DET_OUTPUTS * things * hw);
+    // logit threshold, so that sigmoid is only evaluated for the survivors
+    let logit_tau = if tau <= 0.0 {
+        f32::NEG_INFINITY
+    } else if tau >= 1.0 {
+        f32::INFINITY
+    } else {
+        (tau / (1.0 - tau)).ln()
+    };
+    let mut out: Vec<Anchor> = (0..things)
+        .into_par_iter()
+        .flat_map_iter(|class| {
+            let ch = move |j: usize| &det[(class * DET_OUTPUTS + j) * hw..][..hw];
+            let alpha = ch(0);
+            (0..hw).filter_map(move |pix| {
+                let a = alpha[pix];
+                if a < logit_tau || !a.is_finite() {
+                    return None;
+                }
+                let (r, c) = (pix / w, pix % w);
+                let px = cfg.roi.x[0] + (c as f32 + 0.5) * cell;
+                let py = cfg.roi.y[0] + (r as f32 + 0.5) * cell;
+                let size = |j: usize| ch(j)[pix].clamp(LOG_SIZE_RANGE.0, LOG_SIZE_RANGE.1).exp();
+                Some(Anchor {
+                    class,
+                    score: sigmoid(a),
+                    center: [px + ch(1)[pix], py + ch(2)[pix]],
+                    width: size(3),
+                    length: size(4),
+                    yaw: 0.5 * ch(5)[pix].atan2(ch(6)[pix]),
+                })
+            })
+        })
+        .collect();
+    out.retain(|a| a.center.iter().all(|v| v.is_finite()) && a.yaw.is_finite());
+    out.sort_by(|a, b| b.score.total_cmp(&a.score));
+    out.truncate(max_anchors);
+    out
+}
+
+fn polygon_area(p: &[[f32; 2]]) -> f32 {
+    let n = p.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % n]);
+            a[0] * b[1] - a[1] * b[0]
+        })
+        .sum::<f32>()
+        .abs()
+        * 0.5
+}
+
+/// Clip convex polygon `subject` by convex counter-clockwise polygon `clip` (Sutherland–Hodgman).
+fn clip_convex(subject: &[[f32; 2]], clip: &[[f32; 2]; 4]) -> Vec<[f32; 2]> {
+    let mut out: Vec<[f32; 2]> = subject.to_vec();
+    for i in 0..4 {
+        let (a, b) = (clip[i], clip[(i + 1) % 4]);
+        let side = |p: [f32; 2]| (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]);
+        let input = std::mem::take(&mut out);
+        let Some(&last) = input.last() else { break };
+        let mut prev = last;
+        for &cur in &input {
+            let (sp, sc) = (side(prev), side(cur));
+            if sc >= 0.0 {
+                if sp < 0.0 {
+                    out.push(intersect(prev, cur, sp, sc));
+                }
+                out.push(cur);
+            } else if sp >= 0.0 {
+                out.push(intersect(prev, cur, sp, sc));
+            }
+            prev = cur;
+        }
+    }
+    out
+}
+
+fn intersect(p: [f32; 2], q: [f32; 2], sp: f32, sq: f32) -> [f32; 2] {
+    let t = sp / (sp - sq);
+    [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])]
+}
+
+/// Intersection over union of two rotated BEV boxes.
+pub fn rotated_iou(a: &Anchor, b: &Anchor) -> f32 {
+    let reach = |x: &Anchor| 0.5 * x.length.hypot(x.width);
+    let d = (a.center[0] - b.center[0]).hypot(a.center[1] - b.center[1]);
+    if d >= reach(a) + reach(b) {
+        return 0.0;
+    }
+    let inter = polygon_area(&clip_convex(&a.corners(), &b.corners()));
+    let union = a.length * a.width + b.length * b.width - inter;
+    if union <= 0.0 {
+        0.0
+    } else {
+        inter / union
+    }
+}
+
+/// Greedy class-agnostic NMS over anchors sorted best first: one prototype per object.
+pub fn nms(anchors: Vec<Anchor>, iou_threshold: f32) -> Vec<Anchor> {
+    let mut kept: Vec<Anchor> = Vec::new();
+    for a in anchors {
+        if kept.iter().all(|k| rotated_iou(k, &a) <= iou_threshold) {
+            kept.push(a);
+        }
+    }
+    kept
+}
+
+/// Turn a (C, h, w) map into (h, w, C) so that one pixel's channels are contiguous.
+pub fn to_hwc(chw: &[f32], c: usize, hw: usize) -> Vec<f32> {
+    let mut out = vec![0.0; chw.len()];
+    out.par_chunks_mut(c).enumerate().for_each(|(pix, dst)| {
+        for (ch, d) in dst.iter_mut().enumerate() {
+            *d = chw[ch * hw + pix];
+        }
+    });
+    out
+}
+
+/// Bilinear sample of an (h, w, C) map at metric BEV position `xy`, into `out` (length C).
+pub fn sample_bilinear(cfg: &ModelConfig, hwc: &[f32], c: usize, xy: [f32; 2], out: &mut [f32]) {
+    let (h, w) = cfg.feature_hw();
+    let cell = cfg.feature_cell();
+    let xs = axis_weights_clamped(grid_coord(xy[0], cfg.roi.x[0], cell), w);
+    let ys = axis_weights_clamped(grid_coord(xy[1], cfg.roi.y[0], cell), h);
+    out.fill(0.0);
+    for (yi, wy) in ys {
+        for (xi, wx) in xs {
+            let wgt = wy * wx;
+            if wgt == 0.0 {
+                continue;
+            }
+            let src = &hwc[(yi * w + xi) * c..][..c];
+            for (o, s) in out.iter_mut().zip(src) {
+                *o += wgt * s;
+            }
+        }
+    }
+}
+
+/// The thing prototype of each anchor: Φ_thing (as (h, w, F+1)) sampled at its object centre.
+pub fn thing_prototypes(
+    cfg: &ModelConfig,
+    thing_hwc: &[f32],
+    anchors: &[Anchor],
+) -> Vec<Prototype> {
+    let f = cfg.embedding_dim;
+    anchors
+        .iter()
+        .map(|a| {
+            let mut v = vec![0.0; f + 1];
+            sample_bilinear(cfg, thing_hwc, f + 1, a.center, &mut v);
+            let log_var = v[f];
+            v.truncate(f);
+            Prototype { mu: v, log_var }
+        })
+        .collect()
+}
+
+/// Each point's embedding φ (N × F, row-major): Φ_point, as (h, w, Z·F) with channel `z·F + f`,
+/// sampled trilinearly at the point's (x, y, z).
+pub fn point_embeddings(cfg: &ModelConfig, point_hwc: &[f32], points: &[[f32; 3]]) -> Vec<f32> {
+    let (h, w) = cfg.feature_hw();
+    let (f, z) = (cfg.embedding_dim, cfg.z_bins);
+    let c = f * z;
+    let cell = cfg.feature_cell();
+    let mut out = vec![0.0; points.len() * f];
+    out.par_chunks_mut(f)
+        .zip(points.par_iter())
+        .for_each(|(dst, p)| {
+            let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
+            let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
+            let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], cfg.z_step()), z);
+            for (yi, wy) in ys {
+                for (xi, wx) in xs {
+                    let pix = &point_hwc[(yi * w + xi) * c..][..c];
+                    for (zi, wz) in zs {
+                        let wgt = wy * wx * wz;
+                        if wgt == 0.0 {
+                            continue;
+                        }
+                        for (d, s) in dst.iter_mut().zip(&pix[zi * f..(zi + 1) * f]) {
+                            *d += wgt * s;
+                        }
+                    }
+                }
+            }
+        });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn anchor(center: [f32; 2], length: f32, width: f32, yaw: f32, score: f32) -> Anchor {
+        Anchor {
+            class: 0,
+            score,
+            center,
+            length,
+            width,
+            yaw,
+        }
+    }
+
+    #[test]
+    fn rotated_iou_by_hand() {
+        let a = anchor([0.0, 0.0], 2.0, 2.0, 0.0, 1.0);
+        assert!((rotated_iou(&a, &a) - 1.0).abs() < 1e-5);
+        // Shifted by half its width: overlap 2×1 = 2, union 4 + 4 − 2 = 6.
+        let b = anchor([1.0, 0.0], 2.0, 2.0, 0.0, 1.0);
+        assert!((rotated_iou(&a, &b) - 2.0 / 6.0).abs() < 1e-5);
+        // A square turned by 45° about the same centre: the octagon's area is 8(√2 − 1).
+        let c = anchor([0.0, 0.0], 2.0, 2.0, std::f32::consts::FRAC_PI_4, 1.0);
+        let inter = 8.0 * (2f32.sqrt() - 1.0);
+        assert!((rotated_iou(&a, &c) - inter / (8.0 - inter)).abs() < 1e-4);
+        let far = anchor([10.0, 0.0], 2.0, 2.0, 0.0, 1.0);
+        assert_eq!(rotated_iou(&a, &far), 0.0);
+    }
+
+    #[test]
+    fn nms_keeps_the_best_of_overlapping_boxes() {
+        let boxes = vec![
+            anchor([0.0, 0.0], 4.0, 2.0, 0.0, 0.9),
+            anchor([0.2, 0.0], 4.0, 2.0, 0.05, 0.8),
+            anchor([8.0, 0.0], 4.0, 2.0, 0.0, 0.7),
+        ];
+        let kept = nms(boxes, 0.1);
+        assert_eq!(kept.len(), 2);
+        assert_eq!(kept[0].score, 0.9);
+        assert_eq!(kept[1].center, [8.0, 0.0]);
+    }
+
+    #[test]
+    fn anchors_decode_offsets_sizes_and_yaw() {
+        let cfg = ModelConfig::tiny();
+        let (h, w) = cfg.feature_hw();
+        let hw = h * w;
+        let mut det = vec![-10.0f32; DET_OUTPUTS * cfg.num_things() * hw];
+        let (class, r, c) = (1usize, 3usize, 5usize);
+        let pix = r * w + c;
+        let set =
+            |det: &mut Vec<f32>, j: usize, v: f32| det[(class * DET_OUTPUTS + j) * hw + pix] = v;
+        set(&mut det, 0, 2.0);
+        set(&mut det, 1, 0.5);
+        set(&mut det, 2, -0.25);
+        set(&mut det, 3, 0.0);
+        set(&mut det, 4, 2f32.ln());
+        let theta = 0.3f32;
+        set(&mut det, 5, (2.0 * theta).sin());
+        set(&mut det, 6, (2.0 * theta).cos());
+        let a = anchors(&cfg, &det, 0.5, 10);
+        assert_eq!(a.len(), 1);
+        let a = &a[0];
+        let cell = cfg.feature_cell();
+        assert_eq!(a.class, 1);
+        assert!((a.score - sigmoid(2.0)).abs() < 1e-6);
+        assert!((a.center[0] - (cfg.roi.x[0] + 5.5 * cell + 0.5)).abs() < 1e-5);
+        assert!((a.center[1] - (cfg.roi.y[0] + 3.5 * cell - 0.25)).abs() < 1e-5);
+        assert!((a.width - 1.0).abs() < 1e-5 && (a.length - 2.0).abs() < 1e-5);
+        assert!((a.yaw - theta).abs() < 1e-5);
+    }
+
+    #[test]
+    fn point_embeddings_interpolate_trilinearly() {
+        let cfg = ModelConfig::tiny();
+        let (h, w) = cfg.feature_hw();
+        let (f, z) = (cfg.embedding_dim, cfg.z_bins);
+        // A map whose value is linear in (col, row, zbin): trilinear sampling must reproduce it.
+        let mut hwc = vec![0.0; h * w * z * f];
+        for r in 0..h {
+            for c in 0..w {
+                for zi in 0..z {
+                    for k in 0..f {
+                        hwc[((r * w + c) * z + zi) * f + k] =
+                            c as f32 + 10.0 * r as f32 + 100.0 * zi as f32 + 1000.0 * k as f32;
+                    }
+                }
+            }
+        }
+        let cell = cfg.feature_cell();
+        let (u, v, wz) = (2.3f32, 4.6f32, 1.25f32);
+        let p = [
+            cfg.roi.x[0] + (u + 0.5) * cell,
+            cfg.roi.y[0] + (v + 0.5) * cell,
+            cfg.roi.z[0] + (wz + 0.5) * cfg.z_step(),
+        ];
+        let e = point_embeddings(&cfg, &hwc, &[p]);
+        for (k, got) in e.iter().enumerate() {
+            let want = u + 10.0 * v + 100.0 * wz + 1000.0 * k as f32;
+            assert!((got - want).abs() < 1e-2, "{got} vs {want}");
+        }
+    }
+}

@@ -1,0 +1,404 @@
+//! The pipeline in data-flow order: history → BEV → network → decode → associate → cluster →
+//! result. A [`Model`] is loaded once and shared (Send + Sync); each sensor stream has its own
+//! [`Session`] with its sweep history.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use crate::associate::{associate, Assignment, Association, ThingSet};
+use crate::bev;
+use crate::cluster::{dbscan, NOISE};
+use crate::config::{InferenceConfig, ModelConfig};
+use crate::decode::{self, Anchor, Prototype};
+use crate::error::{Error, Result};
+use crate::network::Network;
+use crate::result::{Box3, Instance, Segmentation, Timings, CLASS_IGNORED, CLASS_UNKNOWN};
+use crate::sweep::{History, PushReport, Sweep};
+use crate::weights::Weights;
+
+/// A loaded, validated model with batch-norm folded: immutable, shareable across threads.
+#[derive(Debug)]
+pub struct Model {
+    config: ModelConfig,
+    network: Network,
+    metadata: std::collections::HashMap<String, String>,
+}
+
+impl Model {
+    /// Load a weights file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_weights(&Weights::from_file(path)?)
+    }
+
+    /// Load from a safetensors buffer in memory.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        Self::from_weights(&Weights::from_bytes(bytes)?)
+    }
+
+    pub fn from_weights(w: &Weights) -> Result<Self> {
+        Ok(Self {
+            config: w.config.clone(),
+            network: w.network()?.fold()?,
+            metadata: w.metadata.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The weights file's metadata (format version, config, training record, ...).
+    pub fn metadata(&self) -> &std::collections::HashMap<String, String> {
+        &self.metadata
+    }
+
+    /// Name of a known class index, `"unknown"` or `"ignored"`; `None` for other ids.
+    pub fn class_name(&self, class_id: i32) -> Option<&str> {
+        match class_id {
+            CLASS_UNKNOWN => Some("unknown"),
+            CLASS_IGNORED => Some("ignored"),
+            i if i >= 0 => self.config.classes.get(i as usize).map(|c| c.name.as_str()),
+            _ => None,
+        }
+    }
+
+    /// Run the network on a BEV input of shape (T·Z, H, W).
+    fn forward(&self, input: &[f32]) -> Result<RawOutputs> {
+        let c = &self.config;
+        let x = Tensor::from_slice(
+            input,
+            (1, c.input_channels(), c.grid_h(), c.grid_w()),
+            &Device::Cpu,
+        )?;
+        let out = self.network.forward_t(&x, false)?;
+        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+        Ok(RawOutputs {
+            detection: flat(&out.detection)?,
+            point: flat(&out.embedding.point)?,
+            thing: flat(&out.embedding.thing)?,
+            stuff: flat(&out.embedding.stuff)?,
+            unknown: flat(&out.embedding.unknown)?[0],
+        })
+    }
+}
+
+struct RawOutputs {
+    detection: Vec<f32>,
+    point: Vec<f32>,
+    thing: Vec<f32>,
+    stuff: Vec<f32>,
+    unknown: f32,
+}
+
+/// One sensor stream: its last T sweeps and its inference parameters. Use from one thread at a
+/// time; open one session per LiDAR on a shared [`Model`].
+#[derive(Debug)]
+pub struct Session {
+    model: Arc<Model>,
+    inference: InferenceConfig,
+    history: History,
+    /// The BEV input, reused from frame to frame.
+    input: Vec<f32>,
+}
+
+impl Session {
+    /// A session with the model's inference defaults.
+    pub fn new(model: Arc<Model>) -> Self {
+        let inference = model.config.inference.clone();
+        Self {
+            history: History::new(model.config.sweeps),
+            input: Vec::new(),
+            inference,
+            model,
+        }
+    }
+
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+
+    pub fn inference(&self) -> &InferenceConfig {
+        &self.inference
+    }
+
+    /// Replace the inference parameters (τ, NMS, k, β, DBSCAN); checked first, unchanged on error.
+    pub fn set_inference(&mut self, inference: InferenceConfig) -> Result<()> {
+        inference.validate()?;
+        self.inference = inference;
+        Ok(())
+    }
+
+    /// Forget all sweeps (e.g. after a jump in time).
+    pub fn reset(&mut self) {
+        self.history.clear();
+    }
+
+    /// Number of sweeps held (at most T).
+    pub fn num_sweeps(&self) -> usize {
+        self.history.len()
+    }
+
+    /// Add a sweep: `points` holds `stride` floats per point, x, y, z first, in the sensor frame;
+    /// `sensor_to_world` is a row-major rigid 4×4 (None = identity). Points with NaN/Inf are
+    /// dropped and counted. On error nothing changes.
+    pub fn push_sweep(
+        &mut self,
+        points: &[f32],
+        stride: usize,
+        timestamp_ns: i64,
+        sensor_to_world: Option<&[f64; 16]>,
+    ) -> Result<PushReport> {
+        let sweep = Sweep::new(points, stride, timestamp_ns, sensor_to_world)?;
+        self.history.push(sweep)
+    }
+
+    /// Segment the newest sweep using the whole history.
+    pub fn segment(&mut self) -> Result<Segmentation> {
+        let t_start = Instant::now();
+        let model = Arc::clone(&self.model);
+        let cfg = &model.config;
+        let inf = &self.inference;
+        let newest = self.history.newest().ok_or(Error::NoSweep)?;
+
+        // 1. History → BEV input.
+        let frames = self.history.to_newest_frame();
+        let sweeps: Vec<(&[[f32; 3]], _)> = frames
+            .iter()
+            .map(|(s, pose)| (s.points.as_slice(), *pose))
+            .collect();
+        self.input.resize(bev::input_len(cfg), 0.0);
+        bev::voxelize(cfg, &sweeps, &mut self.input);
+        let t_vox = Instant::now();
+
+        // 2. Network.
+        let raw = model.forward(&self.input)?;
+        let t_net = Instant::now();
+
+        // 3. Decode: anchors → NMS → thing prototypes; stuff prototypes; point embeddings.
+        let f = cfg.embedding_dim;
+        let (h, w) = cfg.feature_hw();
+        let candidates = decode::anchors(cfg, &raw.detection, inf.score_threshold, inf.max_anchors);
+        let num_anchors = candidates.len();
+        let anchors = decode::nms(candidates, inf.nms_iou_threshold);
+        let thing_hwc = decode::to_hwc(&raw.thing, f + 1, h * w);
+        let thing_protos = decode::thing_prototypes(cfg, &thing_hwc, &anchors);
+        let stuff_protos: Vec<Prototype> = raw
+            .stuff
+            .chunks_exact(f + 1)
+            .map(|v| Prototype {
+                mu: v[..f].to_vec(),
+                log_var: v[f],
+            })
+            .collect();
+        // Points of the newest sweep inside the region: the ones that get a label.
+        let (pts, idx): (Vec<[f32; 3]>, Vec<u32>) = newest
+            .points
+            .iter()
+            .zip(&newest.input_index)
+            .filter(|(p, _)| cfg.roi.contains(**p))
+            .map(|(p, i)| (*p, *i))
+            .unzip();
+        let point_hwc = decode::to_hwc(&raw.point, f * cfg.z_bins, h * w);
+        let emb = decode::point_embeddings(cfg, &point_hwc, &pts);
+        let t_dec = Instant::now();
+
+        // 4. Closed-set association.
+        let centers: Vec<[f32; 2]> = anchors.iter().map(|a| a.center).collect();
+        let things = ThingSet {
+            centers: &centers,
+            prototypes: &thing_protos,
+        };
+        let assoc = associate(
+            &pts,
+            &emb,
+            f,
+            &things,
+            &stuff_protos,
+            raw.unknown,
+            inf.k_nearest,
+        );
+        let t_assoc = Instant::now();
+
+        // 5. Open-set: DBSCAN of the unknown points over eq. (2), then the result.
+        let unknown: Vec<usize> = (0..pts.len())
+            .filter(|&i| assoc[i].assignment == Assignment::Unknown)
+            .collect();
+        let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
+        let mut features = Vec::with_capacity(unknown.len() * (3 + f));
+        for &i in &unknown {
+            features.extend(pts[i].iter().map(|v| v * sb));
+            features.extend(emb[i * f..(i + 1) * f].iter().map(|v| v * se));
+        }
+        let labels = dbscan(&features, 3 + f, inf.dbscan_eps, inf.dbscan_min_points)?;
+        let seg = assemble(
+            cfg,
+            newest.num_input,
+            &pts,
+            &idx,
+            &anchors,
+            &assoc,
+            &unknown,
+            &labels,
+            inf.min_unknown_points,
+        );
+        let t_end = Instant::now();
+
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(Segmentation {
+            timings: Timings {
+                voxelize_ms: ms(t_start, t_vox),
+                network_ms: ms(t_vox, t_net),
+                decode_ms: ms(t_net, t_dec),
+                associate_ms: ms(t_dec, t_assoc),
+                cluster_ms: ms(t_assoc, t_end),
+                total_ms: ms(t_start, t_end),
+            },
+            num_anchors,
+            num_prototypes: anchors.len(),
+            ..seg
+        })
+    }
+}
+
+/// Per-point labels and the instance list from the association and the unknown clusters.
+#[allow(clippy::too_many_arguments)]
+fn assemble(
+    cfg: &ModelConfig,
+    num_input: usize,
+    pts: &[[f32; 3]],
+    input_index: &[u32],
+    anchors: &[Anchor],
+    assoc: &[Association],
+    unknown: &[usize],
+    labels: &[i32],
+    min_unknown_points: usize,
+) -> Segmentation {
+    let mut class_ids = vec![CLASS_IGNORED; num_input];
+    let mut instance_ids = vec![0u32; num_input];
+    let num_things = cfg.num_things();
+
+    // Group member points: thing prototypes first (in anchor order), then unknown clusters.
+    let mut thing_members: Vec<Vec<usize>> = vec![Vec::new(); anchors.len()];
+    for (i, a) in assoc.iter().enumerate() {
+        let o = input_index[i] as usize;
+        match a.assignment {
+            Assignment::Thing(t) => {
+                class_ids[o] = anchors[t as usize].class as i32;
+                thing_members[t as usize].push(i);
+            }
+            Assignment::Stuff(s) => class_ids[o] = (num_things + s as usize) as i32,
+            Assignment::Unknown => class_ids[o] = CLASS_UNKNOWN,
+        }
+    }
+    let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
+    let mut cluster_members: Vec<Vec<usize>> = vec![Vec::new(); n_clusters];
+    for (k, &l) in labels.iter().enumerate() {
+        if l != NOISE {
+            cluster_members[l as usize].push(unknown[k]);
+        }
+    }
+
+    let mut instances = Vec::new();
+    let mut next_id = 1u32;
+    for (t, members) in thing_members.iter().enumerate() {
+        if members.is_empty() {
+            continue;
+        }
+        let a = &anchors[t];
+        let (centroid, zmin, zmax) = centroid_and_height(pts, members);
+        instances.push(Instance {
+            id: next_id,
+            class_id: a.class as i32,
+            is_unknown: false,
+            num_points: members.len() as u32,
+            score: a.score,
+            centroid,
+            bbox: Box3 {
+                center: [a.center[0], a.center[1], 0.5 * (zmin + zmax)],
+                size: [a.length, a.width, zmax - zmin],
+                yaw: a.yaw,
+            },
+        });
+        for &i in members {
+            instance_ids[input_index[i] as usize] = next_id;
+        }
+        next_id += 1;
+    }
+    for members in cluster_members {
+        if members.len() < min_unknown_points.max(1) {
+            continue;
+        }
+        let (centroid, _, _) = centroid_and_height(pts, &members);
+        let score =
+            members.iter().map(|&i| assoc[i].unknown_prob).sum::<f32>() / members.len() as f32;
+        instances.push(Instance {
+            id: next_id,
+            class_id: CLASS_UNKNOWN,
+            is_unknown: true,
+            num_points: members.len() as u32,
+            score,
+            centroid,
+            bbox: fit_box(pts, &members),
+        });
+        for &i in &members {
+            instance_ids[input_index[i] as usize] = next_id;
+        }
+        next_id += 1;
+    }
+    Segmentation {
+        class_ids,
+        instance_ids,
+        instances,
+        timings: Timings::default(),
+        num_anchors: 0,
+        num_prototypes: 0,
+    }
+}
+
+fn centroid_and_height(pts: &[[f32; 3]], members: &[usize]) -> ([f32; 3], f32, f32) {
+    let n = members.len() as f64;
+    let mut c = [0f64; 3];
+    let (mut zmin, mut zmax) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &i in members {
+        for k in 0..3 {
+            c[k] += pts[i][k] as f64;
+        }
+        zmin = zmin.min(pts[i][2]);
+        zmax = zmax.max(pts[i][2]);
+    }
+    (c.map(|v| (v / n) as f32), zmin, zmax)
+}
+
+/// A box around points, aligned with the principal axis of their horizontal spread.
+fn fit_box(pts: &[[f32; 3]], members: &[usize]) -> Box3 {
+    let (c, zmin, zmax) = centroid_and_height(pts, members);
+    let (mut sxx, mut syy, mut sxy) = (0f64, 0f64, 0f64);
+    for &i in members {
+        let (dx, dy) = ((pts[i][0] - c[0]) as f64, (pts[i][1] - c[1]) as f64);
+        sxx += dx * dx;
+        syy += dy * dy;
+        sxy += dx * dy;
+    }
+    let yaw = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let (s, co) = (yaw.sin() as f32, yaw.cos() as f32);
+    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+    for &i in members {
+        let (dx, dy) = (pts[i][0] - c[0], pts[i][1] - c[1]);
+        let (a, b) = (dx * co + dy * s, -dx * s + dy * co);
+        lo = [lo[0].min(a), lo[1].min(b)];
+        hi = [hi[0].max(a), hi[1].max(b)];
+    }
+    let (ma, mb) = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]));
+    Box3 {
+        center: [
+            c[0] + ma * co - mb * s,
+            c[1] + ma * s + mb * co,
+            0.5 * (zmin + zmax),
+        ],
+        size: [hi[0] - lo[0], hi[1] - lo[1], zmax - zmin],
+        yaw: yaw as f32,
+    }
+}

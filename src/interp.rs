@@ -1,0 +1,53 @@
+//! Linear interpolation weights on a grid whose cell centres sit at integer coordinates.
+//! The voxelizer scatters with them (reversed trilinear interpolation), the decoder gathers with
+//! them (trilinear point embeddings, bilinear thing prototypes): one definition for both.
+
+/// The two grid indices around continuous coordinate `u` on an axis of `n` cells, with their
+/// weights `(1 − f, f)`. Indices outside `0..n` get weight 0 (index clamped, so always valid).
+#[inline]
+pub fn axis_weights(u: f32, n: usize) -> [(usize, f32); 2] {
+    let i0 = u.floor();
+    let f = u - i0;
+    let i0 = i0 as i64;
+    let cell = |i: i64, w: f32| {
+        if i >= 0 && (i as usize) < n {
+            (i as usize, w)
+        } else {
+            (0, 0.0)
+        }
+    };
+    [cell(i0, 1.0 - f), cell(i0 + 1, f)]
+}
+
+/// Like [`axis_weights`] after clamping `u` to the centres `[0, n − 1]`: the weights always sum
+/// to 1 (edge values are extended), which is what sampling a feature map needs.
+#[inline]
+pub fn axis_weights_clamped(u: f32, n: usize) -> [(usize, f32); 2] {
+    axis_weights(u.clamp(0.0, (n - 1) as f32), n)
+}
+
+/// Continuous grid coordinate of a metric value `x` on an axis starting at `origin` with cells of
+/// `cell` metres: cell centres are at integer coordinates.
+#[inline]
+pub fn grid_coord(x: f32, origin: f32, cell: f32) -> f32 {
+    (x - origin) / cell - 0.5
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_split_between_neighbours() {
+        let [(i0, w0), (i1, w1)] = axis_weights(2.25, 10);
+        assert_eq!((i0, i1), (2, 3));
+        assert!((w0 - 0.75).abs() < 1e-6 && (w1 - 0.25).abs() < 1e-6);
+        // Left of the first centre, only the first cell receives weight.
+        let [(_, w0), (i1, w1)] = axis_weights(-0.25, 10);
+        assert_eq!((w0, i1), (0.0, 0));
+        assert!((w1 - 0.75).abs() < 1e-6);
+        let [(i0, w0), (_, w1)] = axis_weights_clamped(12.0, 10);
+        assert_eq!((i0, w0, w1), (9, 1.0, 0.0));
+        assert!((grid_coord(0.375, 0.0, 0.25) - 1.0).abs() < 1e-6);
+    }
+}

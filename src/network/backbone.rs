@@ -1,0 +1,79 @@
+//! The residual feature-pyramid backbone (paper, "Backbone network"): residual stages at 1/4,
+//! 1/8 and 1/16 of the input, upsampled to 1/4 and fused by residual (additive) connections.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Conv2d, VarBuilder};
+
+use super::layers::{conv1x1, upsample2, ConvBn, ResBlock};
+use crate::config::ModelConfig;
+
+#[derive(Clone, Debug)]
+pub struct Backbone {
+    stem: ConvBn,
+    stages: Vec<Vec<ResBlock>>,
+    laterals: Vec<Conv2d>,
+}
+
+impl Backbone {
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let b = &cfg.backbone;
+        let stem = ConvBn::load(
+            vb.pp("stem"),
+            cfg.input_channels(),
+            b.stem_width,
+            3,
+            2,
+            true,
+        )?;
+        let mut stages = Vec::with_capacity(3);
+        let mut laterals = Vec::with_capacity(3);
+        let mut cin = b.stem_width;
+        for (s, (&width, &blocks)) in b.stage_widths.iter().zip(&b.stage_blocks).enumerate() {
+            let vbs = vb.pp(format!("stage{s}"));
+            let stage = (0..blocks)
+                .map(|i| {
+                    let (c, stride) = if i == 0 { (cin, 2) } else { (width, 1) };
+                    ResBlock::load(vbs.pp(i.to_string()), c, width, stride)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            stages.push(stage);
+            laterals.push(conv1x1(vb.pp(format!("lateral{s}")), width, b.fpn_width)?);
+            cin = width;
+        }
+        Ok(Self {
+            stem,
+            stages,
+            laterals,
+        })
+    }
+
+    pub fn fold(&self) -> Result<Self> {
+        Ok(Self {
+            stem: self.stem.fold()?,
+            stages: self
+                .stages
+                .iter()
+                .map(|st| st.iter().map(ResBlock::fold).collect())
+                .collect::<Result<_>>()?,
+            laterals: self.laterals.clone(),
+        })
+    }
+
+    /// (N, T·Z, H, W) → (N, C, H/4, W/4).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut x = self.stem.forward_t(x, train)?;
+        let mut scales = Vec::with_capacity(3);
+        for stage in &self.stages {
+            for block in stage {
+                x = block.forward_t(&x, train)?;
+            }
+            scales.push(x.clone());
+        }
+        // Top-down: start at 1/16 and add each finer lateral to the upsampled coarser map.
+        let mut fused = self.laterals[2].forward(&scales[2])?;
+        for s in (0..2).rev() {
+            fused = (self.laterals[s].forward(&scales[s])? + upsample2(&fused)?)?;
+        }
+        Ok(fused)
+    }
+}

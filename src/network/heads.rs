@@ -1,0 +1,126 @@
+//! The detection head and the embedding head (paper, "Detection head", "Embedding head").
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Conv2d, Linear, VarBuilder};
+
+use super::layers::{conv1x1, ConvBn};
+use crate::config::{ModelConfig, DET_OUTPUTS};
+
+/// `head_layers` 3×3 ConvBn+ReLU layers, shared shape of both heads' trunks.
+fn trunk(vb: VarBuilder, cfg: &ModelConfig) -> Result<Vec<ConvBn>> {
+    let b = &cfg.backbone;
+    (0..b.head_layers)
+        .map(|i| {
+            let cin = if i == 0 { b.fpn_width } else { b.head_width };
+            ConvBn::load(vb.pp(i.to_string()), cin, b.head_width, 3, 1, true)
+        })
+        .collect()
+}
+
+fn run_trunk(layers: &[ConvBn], x: &Tensor, train: bool) -> Result<Tensor> {
+    layers
+        .iter()
+        .try_fold(x.clone(), |x, l| l.forward_t(&x, train))
+}
+
+fn fold_trunk(layers: &[ConvBn]) -> Result<Vec<ConvBn>> {
+    layers.iter().map(ConvBn::fold).collect()
+}
+
+/// Four 3×3 convs and a 1×1 conv giving (α, dx, dy, log w, log l, sin 2θ, cos 2θ) for each
+/// thing class: channel `class * 7 + j`.
+#[derive(Clone, Debug)]
+pub struct DetectionHead {
+    layers: Vec<ConvBn>,
+    out: Conv2d,
+}
+
+impl DetectionHead {
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(Self {
+            layers: trunk(vb.pp("layers"), cfg)?,
+            out: conv1x1(
+                vb.pp("out"),
+                cfg.backbone.head_width,
+                DET_OUTPUTS * cfg.num_things(),
+            )?,
+        })
+    }
+
+    pub fn fold(&self) -> Result<Self> {
+        Ok(Self {
+            layers: fold_trunk(&self.layers)?,
+            out: self.out.clone(),
+        })
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.out.forward(&run_trunk(&self.layers, x, train)?)
+    }
+}
+
+/// The embedding head: a four-layer trunk, then the point branch (F·Z channels, channel
+/// `z * F + f`), the thing branch (F+1 channels: μ then log σ²), the stuff branch (global
+/// average pool of the backbone features, one linear map giving (μ, log σ²) per stuff class) and
+/// the learned "unknown" score U.
+#[derive(Clone, Debug)]
+pub struct EmbeddingHead {
+    layers: Vec<ConvBn>,
+    point: Conv2d,
+    thing: Conv2d,
+    stuff: Linear,
+    unknown: Tensor,
+    num_stuff: usize,
+}
+
+/// What the embedding head produces for a batch.
+pub struct EmbeddingOutput {
+    /// (N, F·Z, h, w)
+    pub point: Tensor,
+    /// (N, F+1, h, w)
+    pub thing: Tensor,
+    /// (N, S, F+1)
+    pub stuff: Tensor,
+    /// (1,): the score U of associating with no prototype.
+    pub unknown: Tensor,
+}
+
+impl EmbeddingHead {
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let f = cfg.embedding_dim;
+        let hw = cfg.backbone.head_width;
+        let num_stuff = cfg.num_stuff();
+        Ok(Self {
+            layers: trunk(vb.pp("layers"), cfg)?,
+            point: conv1x1(vb.pp("point"), hw, f * cfg.z_bins)?,
+            thing: conv1x1(vb.pp("thing"), hw, f + 1)?,
+            stuff: candle_nn::linear(cfg.backbone.fpn_width, num_stuff * (f + 1), vb.pp("stuff"))?,
+            unknown: vb.get_with_hints(1, "unknown_score", candle_nn::Init::Const(-(f as f64)))?,
+            num_stuff,
+        })
+    }
+
+    pub fn fold(&self) -> Result<Self> {
+        Ok(Self {
+            layers: fold_trunk(&self.layers)?,
+            ..self.clone()
+        })
+    }
+
+    /// `features` is the backbone's fused map (N, C, h, w).
+    pub fn forward_t(&self, features: &Tensor, train: bool) -> Result<EmbeddingOutput> {
+        let t = run_trunk(&self.layers, features, train)?;
+        let pooled = features.mean(D::Minus1)?.mean(D::Minus1)?; // (N, C)
+        let n = pooled.dim(0)?;
+        let stuff = self
+            .stuff
+            .forward(&pooled)?
+            .reshape((n, self.num_stuff, ()))?;
+        Ok(EmbeddingOutput {
+            point: self.point.forward(&t)?,
+            thing: self.thing.forward(&t)?,
+            stuff,
+            unknown: self.unknown.clone(),
+        })
+    }
+}
