@@ -1,0 +1,158 @@
+//! The `osis` command as a user runs it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn osis(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_osis"))
+        .args(args)
+        .output()
+        .expect("osis runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = osis(args);
+    assert!(
+        out.status.success(),
+        "osis {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("osis-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn real(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/real")
+        .join(name)
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn init_is_deterministic_by_seed_and_info_reads_it_back() {
+    let (a, b, c) = (
+        tmp("a.safetensors"),
+        tmp("b.safetensors"),
+        tmp("c.safetensors"),
+    );
+    for (p, seed) in [(&a, "7"), (&b, "7"), (&c, "8")] {
+        ok(&["init", "--preset", "tiny", "--seed", seed, "--out", s(p)]);
+    }
+    let (a, b, c) = (
+        std::fs::read(a).unwrap(),
+        std::fs::read(b).unwrap(),
+        std::fs::read(c).unwrap(),
+    );
+    assert!(a == b && a != c);
+    let info = ok(&["info", s(&tmp("a.safetensors"))]);
+    assert!(info.contains("osis.format_version = 1"), "{info}");
+    assert!(info.contains("\"name\": \"tiny\""), "{info}");
+    let out = osis(&[
+        "init",
+        "--preset",
+        "huge",
+        "--out",
+        s(&tmp("x.safetensors")),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset `huge`"));
+}
+
+#[test]
+fn segment_a_real_sweep_writes_labels_and_a_picture() {
+    let w = tmp("default.safetensors");
+    ok(&["init", "--preset", "default", "--seed", "0", "--out", s(&w)]);
+    let (label, png) = (tmp("kitti.label"), tmp("kitti.png"));
+    let kitti = real("kitti_000008.bin");
+    let out = ok(&[
+        "segment",
+        "--weights",
+        s(&w),
+        "--out-label",
+        s(&label),
+        "--out-png",
+        s(&png),
+        &kitti,
+    ]);
+    assert!(out.contains("17238 points"), "{out}");
+    assert!(out.contains("timings (ms)"), "{out}");
+    let labels = osis::io::read_labels(&label, Some(17_238)).unwrap();
+    // Every label is a known class id, the unknown id, or 0 for ignored points.
+    let cfg = osis::ModelConfig::default_preset();
+    let mut allowed: Vec<u32> = cfg.classes.iter().map(|c| c.label_id).collect();
+    allowed.extend([cfg.unknown_label_id, 0]);
+    assert!(labels
+        .iter()
+        .all(|&l| allowed.contains(&osis::io::unpack_label(l).0)));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+
+    // Two sweeps with a poses file; then a poses file of the wrong length.
+    let nus = real("nuscenes_lidar_top_1532402927647951.pcd.bin");
+    let poses = tmp("poses.txt");
+    std::fs::write(
+        &poses,
+        "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0.8 0 1 0 0 0 0 1 0\n",
+    )
+    .unwrap();
+    let out = ok(&[
+        "segment",
+        "--weights",
+        s(&w),
+        "--poses",
+        s(&poses),
+        &nus,
+        &nus,
+    ]);
+    assert!(out.contains("34688 points"), "{out}");
+    let bad = osis(&["segment", "--weights", s(&w), "--poses", s(&poses), &nus]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("2 poses"));
+}
+
+#[test]
+fn bench_prints_a_table_and_a_json_line() {
+    let out = ok(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--points",
+        "20000",
+        "--iterations",
+        "2",
+    ]);
+    assert!(out.contains("voxelize"), "{out}");
+    let line = out
+        .lines()
+        .find(|l| l.starts_with('{'))
+        .expect("a JSON line");
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    for key in [
+        "preset",
+        "points",
+        "sweeps",
+        "threads",
+        "voxelize_ms",
+        "network_ms",
+        "decode_ms",
+        "associate_ms",
+        "cluster_ms",
+        "total_ms",
+        "peak_rss_mb",
+    ] {
+        assert!(!v[key].is_null(), "missing {key} in {line}");
+    }
+    assert_eq!(v["preset"], "tiny");
+    assert_eq!(v["sweeps"], 2);
+    assert!(v["points"].as_u64().unwrap() > 15_000);
+}
