@@ -52,6 +52,8 @@ pub mod result;
 
 pub mod engine;
 
+pub mod capi;
+
 pub use cluster::dbscan;
 pub use config::{ClassInfo, ClassKind, InferenceConfig, ModelConfig};
 pub use engine::{Model, Session};

@@ -1,0 +1,542 @@
+//! Models, engines and their options across the C boundary.
+
+use std::ffi::{c_char, CStr, CString};
+use std::sync::Arc;
+
+use super::result::osis_result;
+use super::{boundary, boundary_value, fail, null_arg, set_last_error};
+use super::{OSIS_ERR_POISONED, OSIS_OK};
+use crate::config::InferenceConfig;
+use crate::engine::{Model, Session};
+use crate::error::Error;
+
+/// Options of an engine. Fill with `osis_options_default`, then change what you need; a
+/// negative value means "the model's default". Passing NULL means all defaults.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub struct osis_options {
+    /// `sizeof(osis_options)`, set by `osis_options_default`; lets the struct grow compatibly.
+    pub struct_size: usize,
+    /// τ: anchors scoring below it are dropped, in [0, 1].
+    pub score_threshold: f32,
+    /// IoU above which NMS drops the weaker of two thing anchors, in [0, 1].
+    pub nms_iou_threshold: f32,
+    /// At most this many anchors enter NMS (≥ 1).
+    pub max_anchors: i32,
+    /// k: points are scored against their k nearest thing prototypes (≥ 1).
+    pub k_nearest: i32,
+    /// β of the DBSCAN distance, in [0, 1]: weight of 3D distance against embedding distance.
+    pub beta: f32,
+    /// DBSCAN radius (> 0).
+    pub dbscan_eps: f32,
+    /// DBSCAN core-point count, the point itself included (≥ 1).
+    pub dbscan_min_points: i32,
+    /// Unknown clusters with fewer points are not reported as instances (≥ 0).
+    pub min_unknown_points: i32,
+}
+
+/// Shared model state behind `osis_model` and every engine created from it.
+struct ModelHandle {
+    model: Arc<Model>,
+    class_names: Vec<CString>,
+}
+
+/// A loaded model (immutable weights). May be shared by any number of engines on any threads.
+pub struct osis_model {
+    inner: Arc<ModelHandle>,
+}
+
+/// One sensor stream: its sweep history and options. Use from one thread at a time.
+pub struct osis_engine {
+    session: Session,
+    model: Arc<ModelHandle>,
+    poisoned: bool,
+}
+
+impl ModelHandle {
+    fn new(model: Model) -> Arc<Self> {
+        let class_names = model
+            .config()
+            .classes
+            .iter()
+            .map(|c| CString::new(c.name.replace('\0', " ")).expect("NULs removed"))
+            .collect();
+        Arc::new(Self {
+            model: Arc::new(model),
+            class_names,
+        })
+    }
+}
+
+/// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
+#[no_mangle]
+pub unsafe extern "C" fn osis_options_default(out: *mut osis_options) {
+    if out.is_null() {
+        return;
+    }
+    let d = osis_options {
+        struct_size: std::mem::size_of::<osis_options>(),
+        score_threshold: -1.0,
+        nms_iou_threshold: -1.0,
+        max_anchors: -1,
+        k_nearest: -1,
+        beta: -1.0,
+        dbscan_eps: -1.0,
+        dbscan_min_points: -1,
+        min_unknown_points: -1,
+    };
+    // SAFETY: `out` is non-null and points to an osis_options (caller's contract).
+    unsafe { out.write(d) };
+}
+
+/// The model's inference defaults with the options applied, validated.
+fn apply_options(model: &Model, options: *const osis_options) -> Result<InferenceConfig, Error> {
+    let mut inf = model.config().inference.clone();
+    if options.is_null() {
+        return Ok(inf);
+    }
+    // SAFETY: non-null; read struct_size first, before trusting the rest of the struct.
+    let size = unsafe { std::ptr::addr_of!((*options).struct_size).read_unaligned() };
+    if size != std::mem::size_of::<osis_options>() {
+        return Err(Error::InvalidArgument(format!(
+            "options.struct_size is {size}, this library expects {} (fill the options with osis_options_default)",
+            std::mem::size_of::<osis_options>()
+        )));
+    }
+    // SAFETY: the struct is as large as ours.
+    let o = unsafe { options.read_unaligned() };
+    let count = |v: i32, name: &str| -> Result<Option<usize>, Error> {
+        match v {
+            v if v < 0 => Ok(None),
+            v => Ok(Some(v as usize)),
+        }
+        .and_then(|c| match c {
+            Some(0) if name != "min_unknown_points" => Err(Error::InvalidArgument(format!(
+                "options.{name} must be at least 1 (or negative for the model's default)"
+            ))),
+            c => Ok(c),
+        })
+    };
+    // Negative means "default"; NaN is kept, so that validation names the field.
+    let real = |v: f32| (v.is_nan() || v >= 0.0).then_some(v);
+    if let Some(v) = real(o.score_threshold) {
+        inf.score_threshold = v;
+    }
+    if let Some(v) = real(o.nms_iou_threshold) {
+        inf.nms_iou_threshold = v;
+    }
+    if let Some(v) = count(o.max_anchors, "max_anchors")? {
+        inf.max_anchors = v;
+    }
+    if let Some(v) = count(o.k_nearest, "k_nearest")? {
+        inf.k_nearest = v;
+    }
+    if let Some(v) = real(o.beta) {
+        inf.beta = v;
+    }
+    if let Some(v) = real(o.dbscan_eps) {
+        inf.dbscan_eps = v;
+    }
+    if let Some(v) = count(o.dbscan_min_points, "dbscan_min_points")? {
+        inf.dbscan_min_points = v;
+    }
+    if let Some(v) = count(o.min_unknown_points, "min_unknown_points")? {
+        inf.min_unknown_points = v;
+    }
+    inf.validate().map_err(|e| {
+        Error::InvalidArgument(format!(
+            "options: {}",
+            e.to_string().trim_start_matches("invalid argument: ")
+        ))
+    })?;
+    Ok(inf)
+}
+
+unsafe fn path_arg(path: *const c_char) -> std::path::PathBuf {
+    use std::os::unix::ffi::OsStrExt;
+    // SAFETY: the caller passes a NUL-terminated string.
+    let bytes = unsafe { CStr::from_ptr(path) }.to_bytes();
+    std::path::PathBuf::from(std::ffi::OsStr::from_bytes(bytes))
+}
+
+/// Store a new model handle in `*out`; `load` builds the model.
+unsafe fn model_out(out: *mut *mut osis_model, load: impl FnOnce() -> Result<Model, Error>) -> i32 {
+    if out.is_null() {
+        return null_arg("out_model");
+    }
+    match load() {
+        Ok(m) => {
+            let h = Box::new(osis_model {
+                inner: ModelHandle::new(m),
+            });
+            // SAFETY: out is non-null.
+            unsafe { out.write(Box::into_raw(h)) };
+            OSIS_OK
+        }
+        Err(e) => fail(&e),
+    }
+}
+
+/// Load a weights file (safetensors). On success `*out_model` owns a model; free it with
+/// `osis_model_free` (engines created from it keep it alive on their own).
+#[no_mangle]
+pub unsafe extern "C" fn osis_model_load(
+    weights_path: *const c_char,
+    out_model: *mut *mut osis_model,
+) -> i32 {
+    boundary(
+        || {
+            if weights_path.is_null() {
+                return null_arg("weights_path");
+            }
+            // SAFETY: checked non-null, NUL-terminated by contract.
+            let path = unsafe { path_arg(weights_path) };
+            unsafe { model_out(out_model, || Model::load(&path)) }
+        },
+        || {},
+    )
+}
+
+/// Load a model from a safetensors buffer of `size` bytes; the buffer is only read during the call.
+#[no_mangle]
+pub unsafe extern "C" fn osis_model_load_from_memory(
+    data: *const u8,
+    size: usize,
+    out_model: *mut *mut osis_model,
+) -> i32 {
+    boundary(
+        || {
+            if data.is_null() {
+                return null_arg("data");
+            }
+            // SAFETY: the caller passes `size` readable bytes.
+            let bytes = unsafe { std::slice::from_raw_parts(data, size) };
+            unsafe { model_out(out_model, || Model::from_bytes(bytes)) }
+        },
+        || {},
+    )
+}
+
+/// Free a model handle. NULL is a no-op. Engines created from it stay valid.
+#[no_mangle]
+pub unsafe extern "C" fn osis_model_free(model: *mut osis_model) {
+    if !model.is_null() {
+        // SAFETY: a pointer from osis_model_load*, freed once (caller's contract).
+        boundary_value(|| drop(unsafe { Box::from_raw(model) }), ());
+    }
+}
+
+unsafe fn engine_out(
+    out: *mut *mut osis_engine,
+    model: Arc<ModelHandle>,
+    options: *const osis_options,
+) -> i32 {
+    if out.is_null() {
+        return null_arg("out_engine");
+    }
+    let inf = match apply_options(&model.model, options) {
+        Ok(i) => i,
+        Err(e) => return fail(&e),
+    };
+    let mut session = Session::new(model.model.clone());
+    if let Err(e) = session.set_inference(inf) {
+        return fail(&e);
+    }
+    let e = Box::new(osis_engine {
+        session,
+        model,
+        poisoned: false,
+    });
+    // SAFETY: out is non-null.
+    unsafe { out.write(Box::into_raw(e)) };
+    OSIS_OK
+}
+
+/// Create an engine from a weights file. `options` may be NULL (defaults). On success
+/// `*out_engine` owns the engine; free it with `osis_free`.
+#[no_mangle]
+pub unsafe extern "C" fn osis_create(
+    weights_path: *const c_char,
+    options: *const osis_options,
+    out_engine: *mut *mut osis_engine,
+) -> i32 {
+    boundary(
+        || {
+            if weights_path.is_null() {
+                return null_arg("weights_path");
+            }
+            if out_engine.is_null() {
+                return null_arg("out_engine");
+            }
+            // SAFETY: checked non-null.
+            let path = unsafe { path_arg(weights_path) };
+            match Model::load(&path) {
+                Ok(m) => unsafe { engine_out(out_engine, ModelHandle::new(m), options) },
+                Err(e) => fail(&e),
+            }
+        },
+        || {},
+    )
+}
+
+/// Create an engine from a safetensors buffer in memory (only read during the call).
+#[no_mangle]
+pub unsafe extern "C" fn osis_create_from_memory(
+    data: *const u8,
+    size: usize,
+    options: *const osis_options,
+    out_engine: *mut *mut osis_engine,
+) -> i32 {
+    boundary(
+        || {
+            if data.is_null() {
+                return null_arg("data");
+            }
+            if out_engine.is_null() {
+                return null_arg("out_engine");
+            }
+            // SAFETY: the caller passes `size` readable bytes.
+            let bytes = unsafe { std::slice::from_raw_parts(data, size) };
+            match Model::from_bytes(bytes) {
+                Ok(m) => unsafe { engine_out(out_engine, ModelHandle::new(m), options) },
+                Err(e) => fail(&e),
+            }
+        },
+        || {},
+    )
+}
+
+/// Create an engine on a loaded model (one model, one engine per LiDAR).
+#[no_mangle]
+pub unsafe extern "C" fn osis_create_with_model(
+    model: *const osis_model,
+    options: *const osis_options,
+    out_engine: *mut *mut osis_engine,
+) -> i32 {
+    boundary(
+        || {
+            if model.is_null() {
+                return null_arg("model");
+            }
+            // SAFETY: a live model handle (caller's contract).
+            let m = unsafe { &*model }.inner.clone();
+            unsafe { engine_out(out_engine, m, options) }
+        },
+        || {},
+    )
+}
+
+/// Free an engine. NULL is a no-op.
+#[no_mangle]
+pub unsafe extern "C" fn osis_free(engine: *mut osis_engine) {
+    if !engine.is_null() {
+        // SAFETY: a pointer from osis_create*, freed once (caller's contract).
+        boundary_value(|| drop(unsafe { Box::from_raw(engine) }), ());
+    }
+}
+
+/// Run `f` on a live, unpoisoned engine; a panic inside poisons it.
+fn with_engine(engine: *mut osis_engine, f: impl FnOnce(&mut osis_engine) -> i32) -> i32 {
+    if engine.is_null() {
+        return null_arg("engine");
+    }
+    // SAFETY: a live engine used by one thread at a time (documented contract).
+    let e = unsafe { &mut *engine };
+    if e.poisoned {
+        set_last_error(
+            "engine is poisoned by an earlier internal error; free it and create a new one",
+        );
+        return OSIS_ERR_POISONED;
+    }
+    boundary(
+        || f(e),
+        || {
+            // SAFETY: as above; the panic left the closure's borrow behind.
+            unsafe { (*engine).poisoned = true };
+        },
+    )
+}
+
+/// Add a sweep: `num_points` points of `point_stride` floats (x, y, z first, ≥ 3), a timestamp
+/// strictly after the previous sweep's, and a rigid row-major 4×4 sensor-to-world pose (16
+/// doubles; NULL = identity). Points with NaN/Inf are dropped. The points are copied; nothing
+/// the caller passed is kept. On error the engine is unchanged.
+#[no_mangle]
+pub unsafe extern "C" fn osis_push_sweep(
+    engine: *mut osis_engine,
+    points: *const f32,
+    num_points: usize,
+    point_stride: usize,
+    timestamp_ns: i64,
+    sensor_to_world: *const f64,
+) -> i32 {
+    with_engine(engine, |e| {
+        if points.is_null() {
+            return null_arg("points");
+        }
+        if num_points == 0 {
+            return fail(&Error::BadSweep(
+                "sweep has no points (num_points is 0)".into(),
+            ));
+        }
+        if point_stride < 3 {
+            return fail(&Error::BadSweep(format!(
+                "point_stride is {point_stride} floats; it must be at least 3 (x, y, z first)"
+            )));
+        }
+        let Some(len) = num_points.checked_mul(point_stride) else {
+            return fail(&Error::BadSweep(
+                "num_points × point_stride overflows".into(),
+            ));
+        };
+        // SAFETY: the caller passes num_points·point_stride floats and, if non-null, 16 doubles.
+        let pts = unsafe { std::slice::from_raw_parts(points, len) };
+        let pose = (!sensor_to_world.is_null())
+            .then(|| unsafe { &*(sensor_to_world as *const [f64; 16]) });
+        match e.session.push_sweep(pts, point_stride, timestamp_ns, pose) {
+            Ok(_) => OSIS_OK,
+            Err(err) => fail(&err),
+        }
+    })
+}
+
+/// Segment the newest sweep. On success `*out_result` owns a result; free it with
+/// `osis_result_free`. Results are independent of the engine (they may outlive it).
+#[no_mangle]
+pub unsafe extern "C" fn osis_segment(
+    engine: *mut osis_engine,
+    out_result: *mut *mut osis_result,
+) -> i32 {
+    with_engine(engine, |e| {
+        if out_result.is_null() {
+            return null_arg("out_result");
+        }
+        match e.session.segment() {
+            Ok(seg) => {
+                // SAFETY: out_result is non-null.
+                unsafe { out_result.write(osis_result::boxed(seg)) };
+                OSIS_OK
+            }
+            Err(err) => fail(&err),
+        }
+    })
+}
+
+/// Forget every sweep (e.g. after a jump in time or a relocalisation).
+#[no_mangle]
+pub unsafe extern "C" fn osis_reset(engine: *mut osis_engine) -> i32 {
+    with_engine(engine, |e| {
+        e.session.reset();
+        OSIS_OK
+    })
+}
+
+/// Number of sweeps in the engine's history (at most the model's T); 0 for NULL.
+#[no_mangle]
+pub unsafe extern "C" fn osis_num_sweeps(engine: *const osis_engine) -> usize {
+    // SAFETY: NULL or a live engine.
+    unsafe { engine.as_ref() }.map_or(0, |e| e.session.num_sweeps())
+}
+
+/// Number of known classes (things then stuff); 0 for NULL.
+#[no_mangle]
+pub unsafe extern "C" fn osis_num_classes(engine: *const osis_engine) -> usize {
+    // SAFETY: NULL or a live engine.
+    unsafe { engine.as_ref() }.map_or(0, |e| e.model.class_names.len())
+}
+
+/// Name of a class index, "unknown" for OSIS_CLASS_UNKNOWN, "ignored" for OSIS_CLASS_IGNORED,
+/// NULL for anything else. Owned by the engine's model; valid while the engine lives.
+#[no_mangle]
+pub unsafe extern "C" fn osis_class_name(
+    engine: *const osis_engine,
+    class_id: i32,
+) -> *const c_char {
+    // SAFETY: NULL or a live engine.
+    let Some(e) = (unsafe { engine.as_ref() }) else {
+        return std::ptr::null();
+    };
+    match class_id {
+        super::OSIS_CLASS_UNKNOWN => c"unknown".as_ptr(),
+        super::OSIS_CLASS_IGNORED => c"ignored".as_ptr(),
+        i if i >= 0 => e
+            .model
+            .class_names
+            .get(i as usize)
+            .map_or(std::ptr::null(), |n| n.as_ptr()),
+        _ => std::ptr::null(),
+    }
+}
+
+/// The label id a class is written with in SemanticKITTI label files (the model's unknown label
+/// id for OSIS_CLASS_UNKNOWN); -1 for an invalid id or NULL engine.
+#[no_mangle]
+pub unsafe extern "C" fn osis_class_label_id(engine: *const osis_engine, class_id: i32) -> i64 {
+    // SAFETY: NULL or a live engine.
+    let Some(e) = (unsafe { engine.as_ref() }) else {
+        return -1;
+    };
+    let cfg = e.model.model.config();
+    match class_id {
+        super::OSIS_CLASS_UNKNOWN => cfg.unknown_label_id as i64,
+        i if i >= 0 => cfg
+            .classes
+            .get(i as usize)
+            .map_or(-1, |c| c.label_id as i64),
+        _ => -1,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::capi::*;
+
+    #[test]
+    fn a_panic_inside_an_engine_call_poisons_it() {
+        let w = crate::weights::Weights::random(&crate::config::ModelConfig::tiny(), 1).unwrap();
+        let bytes = w.to_bytes().unwrap();
+        let mut e: *mut osis_engine = std::ptr::null_mut();
+        unsafe {
+            assert_eq!(
+                osis_create_from_memory(bytes.as_ptr(), bytes.len(), std::ptr::null(), &mut e),
+                OSIS_OK
+            );
+        }
+        assert_eq!(with_engine(e, |_| panic!("injected")), OSIS_ERR_INTERNAL);
+        let pts = [1.0f32, 2.0, -1.0];
+        let code = unsafe { osis_push_sweep(e, pts.as_ptr(), 1, 3, 0, std::ptr::null()) };
+        assert_eq!(code, OSIS_ERR_POISONED);
+        unsafe { osis_free(e) };
+    }
+
+    #[test]
+    fn option_values_are_checked_by_name() {
+        let m = Model::from_weights(
+            &crate::weights::Weights::random(&crate::config::ModelConfig::tiny(), 1).unwrap(),
+        )
+        .unwrap();
+        let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
+        unsafe { osis_options_default(o.as_mut_ptr()) };
+        let mut o = unsafe { o.assume_init() };
+        assert_eq!(apply_options(&m, &o).unwrap(), m.config().inference);
+        o.beta = 2.0;
+        assert!(apply_options(&m, &o)
+            .unwrap_err()
+            .to_string()
+            .contains("beta"));
+        o.beta = 0.25;
+        o.k_nearest = 0;
+        assert!(apply_options(&m, &o)
+            .unwrap_err()
+            .to_string()
+            .contains("k_nearest"));
+        o.k_nearest = 2;
+        assert_eq!(apply_options(&m, &o).unwrap().k_nearest, 2);
+        o.struct_size = 8;
+        assert!(apply_options(&m, &o)
+            .unwrap_err()
+            .to_string()
+            .contains("struct_size"));
+    }
+}
