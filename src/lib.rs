@@ -31,8 +31,10 @@
 //! [candle]: https://github.com/huggingface/candle
 
 pub mod config;
+pub mod dataset;
 pub mod error;
 pub mod io;
+pub mod rng;
 pub mod weights;
 
 pub mod sweep;

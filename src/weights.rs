@@ -13,6 +13,7 @@ use safetensors::SafeTensors;
 use crate::config::{ModelConfig, DET_OUTPUTS};
 use crate::error::{Error, Result};
 use crate::network::Network;
+use crate::rng::SplitMix64;
 
 /// Metadata key of the weights format version.
 pub const KEY_FORMAT_VERSION: &str = "osis.format_version";
@@ -132,7 +133,7 @@ impl Weights {
     pub fn random(config: &ModelConfig, seed: u64) -> Result<Self> {
         config.validate()?;
         let specs = tensor_specs(config)?;
-        let mut rng = SplitMix64(seed);
+        let mut rng = SplitMix64::new(seed);
         let mut tensors = HashMap::with_capacity(specs.len());
         for (name, shape) in &specs {
             let n: usize = shape.iter().product();
@@ -251,30 +252,6 @@ fn strip(e: Error) -> String {
     match e {
         Error::BadWeights(m) | Error::BadConfig(m) => m,
         other => other.to_string(),
-    }
-}
-
-/// A small, portable, seedable generator, so that `osis init --seed S` gives the same bytes
-/// everywhere (SplitMix64, Steele et al. 2014), with Box–Muller normals.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in (0, 1].
-    fn unit(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64
-    }
-
-    fn normal(&mut self) -> f64 {
-        let (u1, u2) = (self.unit(), self.unit());
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
 }
 

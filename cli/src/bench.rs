@@ -6,7 +6,9 @@ use std::sync::Arc;
 
 use osis::{Model, ModelConfig, Session, Timings, Weights};
 
-use crate::scene::Scene;
+use osis_sim::sensor::{self, Sensor};
+use osis_sim::world::{SplitKind, World};
+use osis_sim::SWEEP_PERIOD;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -55,16 +57,45 @@ struct Row {
     peak_rss_mb: f64,
 }
 
+/// Sweeps of a Sim4D street (val-like: known things and unknown objects), with the azimuth
+/// resolution scaled so that a sweep has about `points` returns.
+struct Drive {
+    world: World,
+    sensor: Sensor,
+}
+
+impl Drive {
+    fn new(points: usize) -> Self {
+        let world = World::generate(&mut osis::rng::SplitMix64::new(1), SplitKind::Eval, 10.0);
+        let sensor = Sensor::preset("hdl64").expect("a preset");
+        let mut drive = Self { world, sensor };
+        let probe = drive.sweep(0).0.len() / 4;
+        drive.sensor.azimuth_steps = (drive.sensor.azimuth_steps * points).div_ceil(probe.max(1));
+        drive
+    }
+
+    fn sweep(&self, t: usize) -> (Vec<f32>, [f64; 16], i64) {
+        let time = t as f64 * SWEEP_PERIOD;
+        let pose = self.world.ego_pose(time);
+        let prims = self.world.primitives(time);
+        let pts = sensor::cast(&self.sensor, &self.world, &prims, &pose, t as u64)
+            .iter()
+            .flat_map(|r| [r.xyz[0], r.xyz[1], r.xyz[2], r.intensity])
+            .collect();
+        (pts, pose, (time * 1e9) as i64)
+    }
+}
+
 fn bench_model(model: Arc<Model>, points: usize, iterations: usize) -> osis::Result<Row> {
     let cfg = model.config().clone();
-    let scene = Scene::new(1);
+    let drive = Drive::new(points);
     let mut session = Session::new(model);
     let mut t = 0;
     let push = |session: &mut Session, t: &mut usize| -> osis::Result<usize> {
-        let s = scene.sweep(*t, points);
+        let (pts, pose, ts) = drive.sweep(*t);
         *t += 1;
-        session.push_sweep(&s.points, 4, s.timestamp_ns, Some(&s.pose))?;
-        Ok(s.points.len() / 4)
+        session.push_sweep(&pts, 4, ts, Some(&pose))?;
+        Ok(pts.len() / 4)
     };
     for _ in 0..cfg.sweeps {
         push(&mut session, &mut t)?;

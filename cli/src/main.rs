@@ -2,8 +2,8 @@
 
 mod bench;
 mod picture;
-mod scene;
 mod segment;
+mod sim;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -34,6 +34,8 @@ enum Command {
     /// Segment the last of one or more sweeps (KITTI .bin or nuScenes .pcd.bin), using the
     /// earlier ones as history.
     Segment(segment::Args),
+    /// Generate a Sim4D split (synthetic open-set LiDAR benchmark) in the SemanticKITTI layout.
+    Sim(sim::Args),
     /// Time every stage on a 120k-point sweep with a full history; prints a table and JSON lines.
     Bench(bench::Args),
 }
@@ -77,6 +79,7 @@ fn run(cli: Cli) -> osis::Result<()> {
             Ok(())
         }
         Command::Segment(args) => segment::run(args),
+        Command::Sim(args) => sim::run(args),
         Command::Bench(args) => bench::run(args),
     }
 }

@@ -1,8 +1,9 @@
-//! BEV pictures of a segmentation: black background, road in dark grey, known things in warm
-//! colours, unknown instances in cool colours, unknown points outside any instance in white.
+//! BEV pictures, of a segmentation or of ground truth: black background, road dark grey, known
+//! things in warm colours, unknown instances in cool colours.
 
 use std::path::Path;
 
+use osis::dataset::{ClassTable, Group};
 use osis::{ClassKind, Error, ModelConfig, Segmentation, CLASS_IGNORED, CLASS_UNKNOWN};
 
 /// Pixels per BEV cell of the input grid.
@@ -33,39 +34,57 @@ fn instance_colour(id: u32, unknown: bool) -> [u8; 3] {
     }
 }
 
+/// Colour of a segmented point: road grey, known things warm, unknown instances cool,
+/// unknown points outside any instance white; `None` for ignored points.
+pub fn segmentation_colour(cfg: &ModelConfig, seg: &Segmentation, i: usize) -> Option<[u8; 3]> {
+    let class = seg.class_ids[i];
+    let inst = seg.instance_ids[i];
+    if class == CLASS_IGNORED {
+        None
+    } else if inst != 0 {
+        Some(instance_colour(inst, class == CLASS_UNKNOWN))
+    } else if class == CLASS_UNKNOWN {
+        Some([230, 230, 230])
+    } else if cfg.classes[class as usize].kind == ClassKind::Stuff {
+        Some([70, 70, 70])
+    } else {
+        Some([255, 0, 255])
+    }
+}
+
+/// Colour of a ground-truth point by its group: stuff grey, background dim, void dark red,
+/// known-thing instances warm, unknown instances cool (unannotated objects dim violet).
+pub fn ground_truth_colour(table: &ClassTable, label: u32) -> [u8; 3] {
+    let (id, inst) = osis::io::unpack_label(label);
+    match (table.group(id), inst) {
+        (Group::Thing, i) if i != 0 => instance_colour(i, false),
+        (Group::Unknown, i) if i != 0 => instance_colour(i, true),
+        (Group::Thing | Group::Unknown, _) => [160, 80, 200],
+        (Group::Stuff, _) => [70, 70, 70],
+        (Group::Background, _) => [40, 40, 48],
+        (Group::Void, _) => [120, 0, 0],
+    }
+}
+
+/// Write a BEV picture of the region of `cfg`: point i is drawn in `colour(i)` (None: skipped),
+/// points with `on_top(i)` painted last so that objects stay visible over the ground.
 pub fn write_bev(
     path: &Path,
     cfg: &ModelConfig,
     points: impl Iterator<Item = [f32; 3]>,
-    seg: &Segmentation,
+    colour: impl Fn(usize) -> Option<[u8; 3]>,
+    on_top: impl Fn(usize) -> bool,
 ) -> osis::Result<()> {
     let (w, h) = (cfg.grid_w() * SCALE, cfg.grid_h() * SCALE);
     let mut img = vec![0u8; w * h * 3];
     let px = cfg.voxel_size / SCALE as f32;
-    let unknown_ids: std::collections::HashSet<u32> = seg
-        .instances
-        .iter()
-        .filter(|i| i.is_unknown)
-        .map(|i| i.id)
-        .collect();
-    // Draw ground first so that objects are painted over it.
     let mut order: Vec<(usize, [f32; 3])> = points.enumerate().collect();
-    order.sort_by_key(|(i, _)| seg.instance_ids[*i] != 0);
+    order.sort_by_key(|(i, _)| on_top(*i));
     for (i, p) in order {
-        let class = seg.class_ids[i];
-        if class == CLASS_IGNORED {
+        let Some(colour) = colour(i) else { continue };
+        if !cfg.roi.contains(p) {
             continue;
         }
-        let inst = seg.instance_ids[i];
-        let colour = if inst != 0 {
-            instance_colour(inst, unknown_ids.contains(&inst))
-        } else if class == CLASS_UNKNOWN {
-            [230, 230, 230]
-        } else if cfg.classes[class as usize].kind == ClassKind::Stuff {
-            [70, 70, 70]
-        } else {
-            [255, 0, 255]
-        };
         let col = ((p[0] - cfg.roi.x[0]) / px) as usize;
         // +y up in the picture: row 0 is the far +y edge.
         let row = h - 1 - (((p[1] - cfg.roi.y[0]) / px) as usize).min(h - 1);

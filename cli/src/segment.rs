@@ -123,7 +123,13 @@ pub fn run(args: Args) -> osis::Result<()> {
         println!("wrote {}", path.display());
     }
     if let Some(path) = &args.out_png {
-        picture::write_bev(path, &cfg, cloud.xyz(), &seg)?;
+        picture::write_bev(
+            path,
+            &cfg,
+            cloud.xyz(),
+            |i| picture::segmentation_colour(&cfg, &seg, i),
+            |i| seg.instance_ids[i] != 0,
+        )?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -3,7 +3,7 @@
 # soname; the header as C99 and C++; the C examples and the C/C++ tests built with
 # -Wall -Wextra -Wpedantic -Werror and run plainly, under AddressSanitizer + UBSan and under
 # Valgrind; consumers built through pkg-config and through CMake (shared and static); the
-# Python binding's pytest suite. Needs target/release/osis (cargo build --release).
+# Python binding's pytest suite; Sim4D splits read back by numpy. Needs target/release/osis (cargo build --release).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 root=$PWD
@@ -99,6 +99,12 @@ if [ ! -x "$venv/bin/pytest" ]; then
     "$venv/bin/pip" install -q numpy pytest
 fi
 run "pytest bindings/python" env OSIS_LIBRARY="$lib" OSIS_TEST_WEIGHTS="$work/tiny.safetensors" PYTHONPATH="$root/bindings/python" "$venv/bin/python" -m pytest -q bindings/python/tests
+
+echo "== Sim4D read back by an independent reader (numpy)"
+for split in train val rare; do
+    run "osis sim --split $split" "$osis" sim --split "$split" --seed 7 --sequences 2 --sweeps 3 --out "$work/sim4d/$split"
+done
+run "pytest tests/sim" env SIM4D_ROOT="$work/sim4d" "$venv/bin/python" -m pytest -q tests/sim
 
 echo "c-side: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]
