@@ -65,6 +65,17 @@ pub struct World {
     sway: (f64, f64),
 }
 
+/// A static part of the scene (no instance).
+fn background(shape: Shape, label: u16, reflectivity: f32, porosity: f32) -> Primitive {
+    Primitive {
+        shape,
+        label,
+        instance: 0,
+        reflectivity,
+        porosity,
+    }
+}
+
 fn static_box(
     c: [f64; 3],
     half: [f64; 3],
@@ -73,13 +84,7 @@ fn static_box(
     reflectivity: f32,
     porosity: f32,
 ) -> Primitive {
-    Primitive {
-        shape: Shape::Box { c, half, yaw },
-        label,
-        instance: 0,
-        reflectivity,
-        porosity,
-    }
+    background(Shape::Box { c, half, yaw }, label, reflectivity, porosity)
 }
 
 impl World {
@@ -141,47 +146,44 @@ impl World {
                 match rng.below(4) {
                     0 | 1 => {
                         let h = rng.range(2.0, 4.0);
-                        statics.push(Primitive {
-                            shape: Shape::Frustum {
+                        statics.push(background(
+                            Shape::Frustum {
                                 c: [x, y],
                                 z0: 0.0,
                                 z1: h,
                                 r0: 0.15,
                                 r1: 0.12,
                             },
-                            label: cat::TRUNK,
-                            instance: 0,
-                            reflectivity: 0.3,
-                            porosity: 0.0,
-                        });
+                            cat::TRUNK,
+                            0.3,
+                            0.0,
+                        ));
                         let r = rng.range(1.5, 3.0);
-                        statics.push(Primitive {
-                            shape: Shape::Ellipsoid {
+                        statics.push(background(
+                            Shape::Ellipsoid {
                                 c: [x, y, h + r * 0.6],
                                 r: [r, r, r * 0.8],
                                 yaw: 0.0,
                             },
-                            label: cat::VEGETATION,
-                            instance: 0,
-                            reflectivity: 0.5,
-                            porosity: 0.55,
-                        });
+                            cat::VEGETATION,
+                            0.5,
+                            0.55,
+                        ));
                     }
                     2 => {
                         let h = rng.range(4.0, 8.0);
-                        statics.push(Primitive {
-                            shape: Shape::Frustum {
+                        statics.push(background(
+                            Shape::Frustum {
                                 c: [x, y],
                                 z0: 0.0,
                                 z1: h,
                                 r0: 0.1,
                                 r1: 0.08,
                             },
-                            label: cat::POLE,
-                            instance: 0,
-                            reflectivity: 0.5,
-                            porosity: 0.0,
-                        });
+                            cat::POLE,
+                            0.5,
+                            0.0,
+                        ));
                         if rng.chance(0.5) {
                             statics.push(static_box(
                                 [x, y, h - 0.5],
@@ -196,17 +198,16 @@ impl World {
                     _ => {
                         let yb = side * (ROAD_HALF + SIDEWALK + rng.range(0.5, 2.5));
                         let r = rng.range(0.4, 1.2);
-                        statics.push(Primitive {
-                            shape: Shape::Ellipsoid {
+                        statics.push(background(
+                            Shape::Ellipsoid {
                                 c: [x, yb, r * 0.7],
                                 r: [r * 1.5, r, r * 0.8],
                                 yaw: rng.range(0.0, 3.0),
                             },
-                            label: cat::VEGETATION,
-                            instance: 0,
-                            reflectivity: 0.45,
-                            porosity: 0.35,
-                        });
+                            cat::VEGETATION,
+                            0.45,
+                            0.35,
+                        ));
                     }
                 }
                 x += rng.range(5.0, 14.0);
