@@ -73,6 +73,7 @@ unset ASAN_OPTIONS UBSAN_OPTIONS
 echo "== run under Valgrind (no errors, no definite leaks)"
 vg="valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite --show-leak-kinds=definite"
 run "segment_file (valgrind)" $vg "$work/segment_file" "$work/tiny.safetensors" "$kitti"
+run "multi_sweep (valgrind)" $vg "$work/multi_sweep" "$work/tiny.safetensors" "$work/poses.txt" "$nus" "$nus" "$nus"
 run "two_sessions (valgrind)" $vg "$work/two_sessions" "$work/tiny.safetensors" "$kitti"
 run "test_api (valgrind)" $vg "$work/test_api" "$work/tiny.safetensors"
 run "test_wrapper (valgrind)" $vg "$work/test_wrapper" "$work/tiny.safetensors" "$kitti"
