@@ -126,26 +126,23 @@ fn bench_model(model: Arc<Model>, points: usize, iterations: usize) -> osis::Res
 }
 
 pub fn run(args: Args) -> osis::Result<()> {
-    let models: Vec<Arc<Model>> = match &args.weights {
-        Some(path) => vec![Arc::new(Model::load(path)?)],
-        None => {
-            let names: Vec<&str> = if args.preset == "all" {
-                vec!["default", "paper"]
-            } else {
-                vec![args.preset.as_str()]
-            };
-            names
-                .into_iter()
-                .map(|n| {
-                    let cfg = ModelConfig::preset(n)?;
-                    Ok(Arc::new(Model::from_weights(&Weights::random(&cfg, 0)?)?))
-                })
-                .collect::<osis::Result<_>>()?
-        }
+    // Each model is built just before it is timed, so that a preset's peak RSS does not
+    // include the models timed after it.
+    let load = |name: &str| -> osis::Result<Arc<Model>> {
+        Ok(Arc::new(match &args.weights {
+            Some(path) => Model::load(path)?,
+            None => Model::from_weights(&Weights::random(&ModelConfig::preset(name)?, 0)?)?,
+        }))
+    };
+    let names: Vec<&str> = match (&args.weights, args.preset.as_str()) {
+        (Some(_), _) => vec!["weights"],
+        (None, "all") => vec!["default", "paper"],
+        (None, one) => vec![one],
     };
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();
-    for model in models {
+    for name in names {
+        let model = load(name)?;
         let iterations = args
             .iterations
             .unwrap_or(if model.config().name == "paper" {
