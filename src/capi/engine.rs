@@ -105,17 +105,15 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<Inferenc
     }
     // SAFETY: the struct is as large as ours.
     let o = unsafe { options.read_unaligned() };
-    let count = |v: i32, name: &str| -> Result<Option<usize>, Error> {
+    // Negative means "default"; otherwise the count must be at least `min`.
+    let count = |v: i32, name: &str, min: usize| -> Result<Option<usize>, Error> {
         match v {
             v if v < 0 => Ok(None),
+            v if (v as usize) < min => Err(Error::InvalidArgument(format!(
+                "options.{name} must be at least {min} (or negative for the model's default)"
+            ))),
             v => Ok(Some(v as usize)),
         }
-        .and_then(|c| match c {
-            Some(0) if name != "min_unknown_points" => Err(Error::InvalidArgument(format!(
-                "options.{name} must be at least 1 (or negative for the model's default)"
-            ))),
-            c => Ok(c),
-        })
     };
     // Negative means "default"; NaN is kept, so that validation names the field.
     let real = |v: f32| (v.is_nan() || v >= 0.0).then_some(v);
@@ -125,10 +123,10 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<Inferenc
     if let Some(v) = real(o.nms_iou_threshold) {
         inf.nms_iou_threshold = v;
     }
-    if let Some(v) = count(o.max_anchors, "max_anchors")? {
+    if let Some(v) = count(o.max_anchors, "max_anchors", 1)? {
         inf.max_anchors = v;
     }
-    if let Some(v) = count(o.k_nearest, "k_nearest")? {
+    if let Some(v) = count(o.k_nearest, "k_nearest", 1)? {
         inf.k_nearest = v;
     }
     if let Some(v) = real(o.beta) {
@@ -137,10 +135,10 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<Inferenc
     if let Some(v) = real(o.dbscan_eps) {
         inf.dbscan_eps = v;
     }
-    if let Some(v) = count(o.dbscan_min_points, "dbscan_min_points")? {
+    if let Some(v) = count(o.dbscan_min_points, "dbscan_min_points", 1)? {
         inf.dbscan_min_points = v;
     }
-    if let Some(v) = count(o.min_unknown_points, "min_unknown_points")? {
+    if let Some(v) = count(o.min_unknown_points, "min_unknown_points", 0)? {
         inf.min_unknown_points = v;
     }
     inf.validate().map_err(|e| {
