@@ -1,6 +1,7 @@
 //! `osis`: the command-line face of the SDK.
 
 mod bench;
+mod evaluate;
 mod picture;
 mod segment;
 mod sim;
@@ -36,6 +37,10 @@ enum Command {
     Segment(segment::Args),
     /// Generate a Sim4D split (synthetic open-set LiDAR benchmark) in the SemanticKITTI layout.
     Sim(sim::Args),
+    /// Run a method over every sequence of a dataset and write SemanticKITTI predictions.
+    Predict(evaluate::PredictArgs),
+    /// Score predictions: PQ/RQ/SQ for known things and stuff, UQ/RQ/SQ for unknown instances.
+    Eval(evaluate::EvalArgs),
     /// Time every stage on a 120k-point sweep with a full history; prints a table and JSON lines.
     Bench(bench::Args),
 }
@@ -80,6 +85,8 @@ fn run(cli: Cli) -> osis::Result<()> {
         }
         Command::Segment(args) => segment::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Predict(args) => evaluate::run_predict(args),
+        Command::Eval(args) => evaluate::run_eval(args),
         Command::Bench(args) => bench::run(args),
     }
 }

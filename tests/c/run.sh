@@ -3,7 +3,8 @@
 # soname; the header as C99 and C++; the C examples and the C/C++ tests built with
 # -Wall -Wextra -Wpedantic -Werror and run plainly, under AddressSanitizer + UBSan and under
 # Valgrind; consumers built through pkg-config and through CMake (shared and static); the
-# Python binding's pytest suite; Sim4D splits read back by numpy. Needs target/release/osis (cargo build --release).
+# Python binding's pytest suite; Sim4D splits read back by numpy; `osis eval` checked against an
+# independent numpy evaluator. Needs target/release/osis (cargo build --release).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 root=$PWD
@@ -106,6 +107,14 @@ for split in train val rare; do
     run "osis sim --split $split" "$osis" sim --split "$split" --seed 7 --sequences 2 --sweeps 3 --out "$work/sim4d/$split"
 done
 run "pytest tests/sim" env SIM4D_ROOT="$work/sim4d" "$venv/bin/python" -m pytest -q tests/sim
+
+echo "== osis eval against an independent evaluator (numpy)"
+ev=$work/eval
+run "osis sim (eval data)" "$osis" sim --split val --seed 11 --sequences 2 --sweeps 3 --out "$ev/val"
+run "osis predict --method euclid" "$osis" predict --dataset "$ev/val" --method euclid --out "$ev/euclid"
+run "osis predict --method osis" "$osis" predict --dataset "$ev/val" --weights "$work/default.safetensors" --out "$ev/osis"
+run "osis predict --method bottomup" "$osis" predict --dataset "$ev/val" --weights "$work/default.safetensors" --method bottomup --out "$ev/bottomup"
+run "pytest tests/eval" env EVAL_ROOT="$ev" OSIS="$osis" "$venv/bin/python" -m pytest -q tests/eval
 
 echo "c-side: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]

@@ -1,0 +1,475 @@
+//! Evaluation of open-set instance segmentation: the paper's metrics ([`metrics`]) and the
+//! methods compared by them ([`Method`]): OSIS itself, the BottomUp baseline, and a purely
+//! geometric pipeline (ground removal + Euclidean clustering, as PCL / Autoware do).
+
+pub mod metrics;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use osis::dataset::{Dataset, Group};
+use osis::io::{pack_label, write_labels};
+use osis::rng::SplitMix64;
+use osis::{dbscan, Error, Model, Result, Session, CLASS_IGNORED, CLASS_UNKNOWN};
+
+/// How predictions are made.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Method {
+    /// The full method, with the model's (or overridden) β.
+    Osis { beta: Option<f32> },
+    /// The model's closed-set semantics, then DBSCAN on xyz only for the unknown points.
+    BottomUp,
+    /// Ground removal, then Euclidean clustering of everything else; no model.
+    Euclid(EuclidParams),
+}
+
+impl Method {
+    pub fn parse(name: &str, beta: Option<f32>) -> Result<Self> {
+        match name {
+            "osis" => Ok(Method::Osis { beta }),
+            "bottomup" => Ok(Method::BottomUp),
+            "euclid" => Ok(Method::Euclid(EuclidParams::default())),
+            other => Err(Error::InvalidArgument(format!(
+                "unknown method `{other}`; methods: osis, bottomup, euclid"
+            ))),
+        }
+    }
+
+    pub fn needs_model(&self) -> bool {
+        !matches!(self, Method::Euclid(_))
+    }
+}
+
+/// Parameters of the geometric baseline (Autoware euclidean_cluster-like defaults).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EuclidParams {
+    /// Points within this distance of the fitted ground plane are ground (m).
+    pub ground_threshold: f32,
+    /// Points closer than this are in the same cluster (m).
+    pub cluster_tolerance: f32,
+    /// Clusters with fewer points are dropped.
+    pub min_cluster: usize,
+    /// RANSAC iterations of the ground fit.
+    pub iterations: usize,
+}
+
+impl Default for EuclidParams {
+    fn default() -> Self {
+        Self {
+            ground_threshold: 0.2,
+            cluster_tolerance: 0.5,
+            min_cluster: 10,
+            iterations: 200,
+        }
+    }
+}
+
+/// The geometric baseline on one sweep: for each point, `Some(true)` for ground, and a cluster
+/// label (−1 = none) for the rest.
+pub fn euclid(points: &[[f32; 3]], p: &EuclidParams) -> (Vec<bool>, Vec<i32>) {
+    // RANSAC plane among the low points; the plane must be near horizontal.
+    let low: Vec<usize> = (0..points.len()).filter(|&i| points[i][2] < -1.0).collect();
+    let mut rng = SplitMix64::new(0x6E0);
+    let mut best: Option<([f32; 3], f32, usize)> = None;
+    if low.len() >= 3 {
+        for _ in 0..p.iterations {
+            let [a, b, c] = [0, 1, 2].map(|_| points[low[rng.below(low.len())]]);
+            let (u, v) = (
+                [b[0] - a[0], b[1] - a[1], b[2] - a[2]],
+                [c[0] - a[0], c[1] - a[1], c[2] - a[2]],
+            );
+            let n = [
+                u[1] * v[2] - u[2] * v[1],
+                u[2] * v[0] - u[0] * v[2],
+                u[0] * v[1] - u[1] * v[0],
+            ];
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            if len < 1e-6 || (n[2] / len).abs() < 0.95 {
+                continue;
+            }
+            let n = [n[0] / len, n[1] / len, n[2] / len];
+            let d = -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2]);
+            let inliers = low
+                .iter()
+                .filter(|&&i| {
+                    (n[0] * points[i][0] + n[1] * points[i][1] + n[2] * points[i][2] + d).abs()
+                        < p.ground_threshold
+                })
+                .count();
+            if best.is_none_or(|b| inliers > b.2) {
+                best = Some((n, d, inliers));
+            }
+        }
+    }
+    let ground: Vec<bool> = match best {
+        Some((n, d, _)) => points
+            .iter()
+            .map(|q| (n[0] * q[0] + n[1] * q[1] + n[2] * q[2] + d).abs() < p.ground_threshold)
+            .collect(),
+        None => vec![false; points.len()],
+    };
+    let rest: Vec<usize> = (0..points.len()).filter(|&i| !ground[i]).collect();
+    let features: Vec<f32> = rest.iter().flat_map(|&i| points[i]).collect();
+    let labels =
+        dbscan(&features, 3, p.cluster_tolerance, 1).expect("finite points, valid parameters");
+    let mut sizes = vec![0usize; labels.iter().map(|&l| l + 1).max().unwrap_or(0).max(0) as usize];
+    for &l in &labels {
+        sizes[l as usize] += 1;
+    }
+    // Renumber the clusters that are kept, 0.. in order.
+    let mut renum = vec![-1i32; sizes.len()];
+    let mut next = 0;
+    for (c, &n) in sizes.iter().enumerate() {
+        if n >= p.min_cluster {
+            renum[c] = next;
+            next += 1;
+        }
+    }
+    let mut out = vec![-1; points.len()];
+    for (k, &i) in rest.iter().enumerate() {
+        out[i] = renum[labels[k] as usize];
+    }
+    (ground, out)
+}
+
+/// Statistics of a prediction run.
+#[derive(Debug, Default)]
+pub struct PredictReport {
+    pub sweeps: usize,
+    pub seconds: f64,
+}
+
+/// Run `method` over every sequence of `ds` (sweeps in order, with their poses) and write
+/// `out/sequences/NN/predictions/NNNNNN.label`.
+pub fn predict(
+    ds: &Dataset,
+    model: Option<Arc<Model>>,
+    method: &Method,
+    out: &Path,
+) -> Result<PredictReport> {
+    let start = std::time::Instant::now();
+    let unknown_id = ds.classes.unknown_label_id;
+    let stuff_id = ds
+        .classes
+        .labels
+        .iter()
+        .find(|l| l.group == Group::Stuff)
+        .map(|l| l.id);
+    let mut report = PredictReport::default();
+    for seq in &ds.sequences {
+        let dir = out.join("sequences").join(seq).join("predictions");
+        std::fs::create_dir_all(&dir).map_err(|e| Error::Io {
+            path: dir.clone(),
+            source: e,
+        })?;
+        let poses = ds.poses(seq)?;
+        let mut session = match (&model, method) {
+            (Some(m), _) if method.needs_model() => {
+                let mut s = Session::new(m.clone());
+                let mut inf = s.inference().clone();
+                match method {
+                    Method::Osis { beta: Some(b) } => inf.beta = *b,
+                    Method::BottomUp => inf.beta = 1.0,
+                    _ => {}
+                }
+                s.set_inference(inf)?;
+                Some(s)
+            }
+            (None, _) if method.needs_model() => {
+                return Err(Error::InvalidArgument(format!(
+                    "method {method:?} needs --weights"
+                )));
+            }
+            _ => None,
+        };
+        for (i, pose) in poses.iter().enumerate() {
+            let frame = ds.frame(seq, i)?;
+            let labels: Vec<u32> = match (&mut session, method) {
+                (Some(s), _) => {
+                    s.push_sweep(
+                        &frame.points.data,
+                        frame.points.stride,
+                        i as i64 * 100_000_000,
+                        Some(pose),
+                    )?;
+                    let seg = s.segment()?;
+                    let cfg = s.model().config();
+                    seg.class_ids
+                        .iter()
+                        .zip(&seg.instance_ids)
+                        .map(|(&c, &inst)| {
+                            let sem = match c {
+                                CLASS_UNKNOWN => unknown_id,
+                                CLASS_IGNORED => 0,
+                                k => cfg.classes[k as usize].label_id,
+                            };
+                            pack_label(sem, inst)
+                        })
+                        .collect::<Result<_>>()?
+                }
+                (None, Method::Euclid(p)) => {
+                    let pts: Vec<[f32; 3]> = frame.points.xyz().collect();
+                    let (ground, clusters) = euclid(&pts, p);
+                    ground
+                        .iter()
+                        .zip(&clusters)
+                        .map(|(&g, &c)| match (g, c) {
+                            (true, _) => pack_label(stuff_id.unwrap_or(0), 0),
+                            (false, c) if c >= 0 => pack_label(unknown_id, (c + 1) as u32),
+                            _ => Ok(0),
+                        })
+                        .collect::<Result<_>>()?
+                }
+                (None, _) => unreachable!("model methods have a session"),
+            };
+            write_labels(dir.join(format!("{i:06}.label")), &labels)?;
+            report.sweeps += 1;
+        }
+    }
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// Evaluate the predictions in `pred_root` against `ds`. With `range`, points outside
+/// |x|, |y| < range (sensor frame) are treated as void, so that a model with a smaller region
+/// is scored on the region it covers.
+pub fn evaluate(
+    ds: &Dataset,
+    pred_root: &Path,
+    min_points: u64,
+    range: Option<f32>,
+) -> Result<metrics::Summary> {
+    let mut ev = metrics::Evaluator::new(ds.classes.clone(), min_points);
+    for seq in &ds.sequences {
+        for i in 0..ds.num_frames(seq)? {
+            let frame = ds.frame(seq, i)?;
+            let gt = frame.labels.ok_or_else(|| {
+                Error::InvalidArgument(format!("sequence {seq} sweep {i} has no labels"))
+            })?;
+            let path = pred_root
+                .join("sequences")
+                .join(seq)
+                .join("predictions")
+                .join(format!("{i:06}.label"));
+            let pred = osis::io::read_labels(&path, Some(gt.len()))?;
+            let gt: Vec<u32> = match range {
+                Some(r) => frame
+                    .points
+                    .xyz()
+                    .zip(&gt)
+                    .map(|(p, &g)| {
+                        if p[0].abs() < r && p[1].abs() < r {
+                            g
+                        } else {
+                            0
+                        }
+                    })
+                    .collect(),
+                None => gt,
+            };
+            ev.add_scan(&gt, &pred)?;
+        }
+    }
+    Ok(ev.summary())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::metrics::Evaluator;
+    use super::*;
+    use osis::dataset::{ClassTable, LabelInfo};
+
+    fn table() -> ClassTable {
+        let l = |id, name: &str, group| LabelInfo {
+            id,
+            name: name.into(),
+            group,
+        };
+        ClassTable {
+            unknown_label_id: 255,
+            labels: vec![
+                l(0, "unlabelled", Group::Void),
+                l(1, "vehicle", Group::Thing),
+                l(2, "pedestrian", Group::Thing),
+                l(10, "road", Group::Stuff),
+                l(50, "building", Group::Background),
+                l(100, "cone", Group::Unknown),
+            ],
+        }
+    }
+
+    fn lab(sem: u32, inst: u32) -> u32 {
+        sem | (inst << 16)
+    }
+
+    /// A scan: 10 road points, vehicle #1 of 6 points, vehicle #2 of 4, a cone (#3) of 5, 3
+    /// building points, 2 void points.
+    fn scene() -> Vec<u32> {
+        let mut v = vec![lab(10, 0); 10];
+        v.extend(vec![lab(1, 1); 6]);
+        v.extend(vec![lab(1, 2); 4]);
+        v.extend(vec![lab(100, 3); 5]);
+        v.extend(vec![lab(50, 0); 3]);
+        v.extend(vec![lab(0, 0); 2]);
+        v
+    }
+
+    /// The perfect prediction: known classes as they are, the cone as "unknown" instance 9.
+    fn perfect() -> Vec<u32> {
+        scene()
+            .into_iter()
+            .map(|g| {
+                if g & 0xFFFF == 100 {
+                    lab(255, 9)
+                } else if g & 0xFFFF == 50 {
+                    lab(255, 0)
+                } else {
+                    g
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_perfect_prediction_scores_100() {
+        let mut e = Evaluator::new(table(), 1);
+        e.add_scan(&scene(), &perfect()).unwrap();
+        let s = e.summary();
+        assert_eq!(
+            (s.thing_pq, s.stuff_pq, s.unknown_uq),
+            (100.0, 100.0, 100.0)
+        );
+        assert_eq!(s.unknown_counts.tp, 1);
+    }
+
+    #[test]
+    fn an_instance_split_in_two_just_below_and_above_half() {
+        // Vehicle #1 (6 points) predicted as 3 + 3: IoU of either half is 3/6 = 0.5, not > 0.5.
+        let mut pred = perfect();
+        for p in pred.iter_mut().skip(10).take(3) {
+            *p = lab(1, 7);
+        }
+        let mut e = Evaluator::new(table(), 1);
+        e.add_scan(&scene(), &pred).unwrap();
+        let v = e
+            .summary()
+            .classes
+            .into_iter()
+            .find(|c| c.name == "vehicle")
+            .unwrap();
+        assert_eq!((v.counts.tp, v.counts.fp, v.counts.fn_), (1, 2, 1)); // #2 matched; halves FP; #1 FN
+                                                                         // Split 4 + 2: the 4-point part has IoU 4/6 > 0.5 and matches.
+        let mut pred = perfect();
+        for p in pred.iter_mut().skip(10).take(2) {
+            *p = lab(1, 7);
+        }
+        let mut e = Evaluator::new(table(), 1);
+        e.add_scan(&scene(), &pred).unwrap();
+        let v = e
+            .summary()
+            .classes
+            .into_iter()
+            .find(|c| c.name == "vehicle")
+            .unwrap();
+        assert_eq!((v.counts.tp, v.counts.fp, v.counts.fn_), (2, 1, 0));
+        assert!((v.counts.iou_sum - (1.0 + 4.0 / 6.0)).abs() < 1e-12);
+        let q = v.quality;
+        let rq = 2.0 / (2.0 + 0.5);
+        assert!(
+            (q.rq - 100.0 * rq).abs() < 1e-9
+                && (q.pq - 100.0 * rq * (1.0 + 4.0 / 6.0) / 2.0).abs() < 1e-9
+        );
+    }
+
+    #[test]
+    fn void_points_are_removed_from_both_sides() {
+        // Predicting the void points as part of the cone must not change its IoU.
+        let mut pred = perfect();
+        let n = pred.len();
+        pred[n - 2] = lab(255, 9);
+        pred[n - 1] = lab(255, 9);
+        let mut e = Evaluator::new(table(), 1);
+        e.add_scan(&scene(), &pred).unwrap();
+        assert_eq!(e.summary().unknown_uq, 100.0);
+    }
+
+    #[test]
+    fn small_segments_count_only_when_matched() {
+        // Miss vehicle #2 (4 points) entirely: FN with min_points 1, ignored with min_points 5;
+        // a spurious 3-point vehicle is FP only below min_points 4.
+        let mut pred = perfect();
+        for p in pred.iter_mut().skip(16).take(4) {
+            *p = lab(10, 0);
+        }
+        pred[0] = lab(1, 8);
+        pred[1] = lab(1, 8);
+        pred[2] = lab(1, 8);
+        for (minp, want) in [(1, (1, 1, 1)), (5, (1, 0, 0))] {
+            let mut e = Evaluator::new(table(), minp);
+            e.add_scan(&scene(), &pred).unwrap();
+            let v = e
+                .summary()
+                .classes
+                .into_iter()
+                .find(|c| c.name == "vehicle")
+                .unwrap();
+            assert_eq!(
+                (v.counts.tp, v.counts.fp, v.counts.fn_),
+                want,
+                "min_points {minp}"
+            );
+        }
+    }
+
+    #[test]
+    fn stuff_is_one_segment_and_unknown_is_recall_only() {
+        // Road predicted as two instance ids: one segment of 6 (IoU 0.6) matches, the other is FP.
+        let mut pred = perfect();
+        for p in pred.iter_mut().take(4) {
+            *p = lab(10, 5);
+        }
+        // Extra unknown predictions on the building are neither rewarded nor punished.
+        let n = pred.len();
+        for p in pred.iter_mut().skip(n - 5).take(3) {
+            *p = lab(255, 4);
+        }
+        let mut e = Evaluator::new(table(), 1);
+        e.add_scan(&scene(), &pred).unwrap();
+        let s = e.summary();
+        let road = s.classes.iter().find(|c| c.name == "road").unwrap();
+        assert_eq!((road.counts.tp, road.counts.fp, road.counts.fn_), (1, 1, 0));
+        assert!((road.counts.iou_sum - 0.6).abs() < 1e-12);
+        assert_eq!((s.unknown_uq, s.unknown_counts.fp), (100.0, 0));
+        assert!(e.add_scan(&scene(), &pred[1..]).is_err());
+    }
+
+    #[test]
+    fn euclid_separates_ground_and_objects() {
+        let mut pts = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                pts.push([i as f32 * 0.5 - 10.0, j as f32 * 0.5 - 10.0, -1.73]);
+            }
+        }
+        let n_ground = pts.len();
+        for k in 0..30 {
+            pts.push([
+                3.0 + 0.05 * (k % 5) as f32,
+                2.0,
+                -1.2 + 0.05 * (k / 5) as f32,
+            ]);
+            pts.push([
+                -4.0,
+                -3.0 + 0.05 * (k % 5) as f32,
+                -1.2 + 0.05 * (k / 5) as f32,
+            ]);
+        }
+        let (ground, clusters) = euclid(&pts, &EuclidParams::default());
+        assert!(ground[..n_ground].iter().all(|&g| g));
+        assert!(ground[n_ground..].iter().all(|&g| !g));
+        let a = clusters[n_ground];
+        let b = clusters[n_ground + 1];
+        assert!(a >= 0 && b >= 0 && a != b);
+        assert!(clusters[n_ground..].iter().step_by(2).all(|&c| c == a));
+    }
+}
