@@ -5,6 +5,7 @@ mod evaluate;
 mod picture;
 mod segment;
 mod sim;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -37,6 +38,8 @@ enum Command {
     Segment(segment::Args),
     /// Generate a Sim4D split (synthetic open-set LiDAR benchmark) in the SemanticKITTI layout.
     Sim(sim::Args),
+    /// Train a model on a dataset split, on the same network code as inference.
+    Train(train::Args),
     /// Run a method over every sequence of a dataset and write SemanticKITTI predictions.
     Predict(evaluate::PredictArgs),
     /// Score predictions: PQ/RQ/SQ for known things and stuff, UQ/RQ/SQ for unknown instances.
@@ -85,6 +88,7 @@ fn run(cli: Cli) -> osis::Result<()> {
         }
         Command::Segment(args) => segment::run(args),
         Command::Sim(args) => sim::run(args),
+        Command::Train(args) => train::run(args),
         Command::Predict(args) => evaluate::run_predict(args),
         Command::Eval(args) => evaluate::run_eval(args),
         Command::Bench(args) => bench::run(args),

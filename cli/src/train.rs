@@ -1,0 +1,69 @@
+//! `osis train`.
+
+use std::path::PathBuf;
+
+use osis_train::{train, TrainOptions};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Training split (SemanticKITTI layout, e.g. from `osis sim --split train`).
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value = "default")]
+    preset: String,
+    /// The trained weights; OUT.csv (every loss term per step), OUT.png (loss curves) and
+    /// OUT.ckpt.safetensors (the latest checkpoint) are written beside it.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 2000)]
+    iterations: usize,
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
+    /// Adam learning rate, ×0.1 after half of the iterations.
+    #[arg(long, default_value_t = 2e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: usize,
+    /// Continue from a checkpoint (weights and step; Adam's moments restart).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Points per sample for the embedding losses.
+    #[arg(long, default_value_t = 3000)]
+    max_points: usize,
+    /// Disable augmentation (rotation, flip, scaling, point dropout).
+    #[arg(long)]
+    no_augment: bool,
+}
+
+pub fn run(a: Args) -> osis::Result<()> {
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let o = TrainOptions {
+        data: a.data,
+        preset: a.preset,
+        out: a.out.clone(),
+        iterations: a.iterations,
+        batch: a.batch.max(1),
+        lr: a.lr,
+        seed: a.seed,
+        checkpoint_every: a.checkpoint_every,
+        resume: a.resume,
+        max_points: a.max_points,
+        augment: !a.no_augment,
+        only: None,
+        quiet: false,
+        command,
+    };
+    let r = train(&o)?;
+    println!(
+        "trained {} steps in {:.0} s ({:.2} s/step): mean total loss {:.3} over the first 10 % → {:.3} over the last 10 %; wrote {}",
+        r.steps,
+        r.seconds,
+        r.seconds / r.steps.max(1) as f64,
+        r.first_mean,
+        r.last_mean,
+        a.out.display()
+    );
+    Ok(())
+}

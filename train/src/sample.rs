@@ -1,0 +1,256 @@
+//! One training sample: the BEV input of a sweep with its history (built by the same code as
+//! inference), augmented, with detection targets on the feature grid and per-point association
+//! targets. Only known-class labels are used: every point that is not a known thing or stuff is
+//! an "unknown" target, and unknown objects' instance ids are never read.
+
+use std::collections::HashMap;
+
+use osis::bev;
+use osis::config::{ClassKind, ModelConfig};
+use osis::dataset::{Dataset, Group};
+use osis::rng::SplitMix64;
+use osis::sweep::Pose;
+use osis::{Error, Result};
+
+/// What a point should associate with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PointTarget {
+    /// The prototype of this object (index into `Sample::objects`).
+    Thing(usize),
+    /// The prototype of this stuff class (index among the stuff classes).
+    Stuff(usize),
+    /// The learned score U.
+    Unknown,
+}
+
+/// A known-thing object in the (augmented) newest sensor frame.
+#[derive(Clone, Copy, Debug)]
+pub struct Object {
+    /// Thing class index.
+    pub class: usize,
+    pub center: [f32; 2],
+    pub length: f32,
+    pub width: f32,
+    pub yaw: f32,
+}
+
+/// A positive detection pixel: class, feature pixel, regression targets.
+#[derive(Clone, Copy, Debug)]
+pub struct Positive {
+    pub class: usize,
+    pub pixel: usize,
+    /// dx, dy (m), log w, log l, sin 2θ, cos 2θ.
+    pub target: [f32; 6],
+    /// Heading of the object (for the IoU loss frame).
+    pub yaw: f32,
+}
+
+pub struct Sample {
+    pub input: Vec<f32>,
+    pub points: Vec<[f32; 3]>,
+    pub targets: Vec<PointTarget>,
+    pub objects: Vec<Object>,
+    pub positives: Vec<Positive>,
+    /// Per thing class and feature pixel: true where the pixel is a negative (not positive and
+    /// not in the ignore band around an object).
+    pub negatives: Vec<Vec<bool>>,
+}
+
+/// Augmentation drawn per sample.
+#[derive(Clone, Copy, Debug)]
+pub struct Augment {
+    pub yaw: f32,
+    pub flip: bool,
+    pub scale: f32,
+    pub dropout: f32,
+}
+
+impl Augment {
+    pub fn none() -> Self {
+        Self {
+            yaw: 0.0,
+            flip: false,
+            scale: 1.0,
+            dropout: 0.0,
+        }
+    }
+
+    pub fn random(rng: &mut SplitMix64) -> Self {
+        Self {
+            yaw: rng.range(-std::f64::consts::PI, std::f64::consts::PI) as f32,
+            flip: rng.chance(0.5),
+            scale: rng.range(0.95, 1.05) as f32,
+            dropout: rng.range(0.0, 0.1) as f32,
+        }
+    }
+
+    fn point(&self, p: [f32; 3]) -> [f32; 3] {
+        let y = if self.flip { -p[1] } else { p[1] };
+        let (s, c) = self.yaw.sin_cos();
+        [
+            self.scale * (c * p[0] - s * y),
+            self.scale * (s * p[0] + c * y),
+            self.scale * p[2],
+        ]
+    }
+
+    fn heading(&self, yaw: f32) -> f32 {
+        (if self.flip { -yaw } else { yaw }) + self.yaw
+    }
+}
+
+/// Radius (m) within which a feature pixel centre is a positive for an object, and the band
+/// beyond it where pixels are neither positive nor negative.
+pub fn positive_radius(o: &Object) -> f32 {
+    (0.5 * o.length.min(o.width)).max(0.8)
+}
+const IGNORE_BAND: f32 = 1.0;
+
+/// Build sample `i` of sequence `seq` (with the T − 1 sweeps before it as history).
+pub fn build(
+    cfg: &ModelConfig,
+    ds: &Dataset,
+    seq: &str,
+    i: usize,
+    aug: Augment,
+    rng: &mut SplitMix64,
+) -> Result<Sample> {
+    let poses = ds.poses(seq)?;
+    let newest = Pose::from_row_major(&poses[i])?;
+    let inv = newest.inverse();
+    let label_class: HashMap<u32, usize> = cfg
+        .classes
+        .iter()
+        .enumerate()
+        .map(|(k, c)| (c.label_id, k))
+        .collect();
+    let num_things = cfg.num_things();
+    let mut sweeps: Vec<Vec<[f32; 3]>> = Vec::new();
+    let mut newest_frame = None;
+    for t in 0..cfg.sweeps {
+        let Some(j) = i.checked_sub(t) else { break };
+        let f = ds.frame(seq, j)?;
+        let to_newest = inv.compose(&Pose::from_row_major(&poses[j])?);
+        let pts: Vec<[f32; 3]> = f
+            .points
+            .xyz()
+            .map(|p| aug.point(to_newest.apply(p)))
+            .collect();
+        if t == 0 {
+            newest_frame = Some(f);
+        }
+        sweeps.push(pts);
+    }
+    let frame = newest_frame.expect("t = 0 exists");
+    let labels = frame
+        .labels
+        .ok_or_else(|| Error::InvalidArgument(format!("{seq}/{i} has no labels")))?;
+    let mut input = vec![0.0; bev::input_len(cfg)];
+    let frames: Vec<(&[[f32; 3]], Pose)> = sweeps
+        .iter()
+        .map(|s| (s.as_slice(), Pose::IDENTITY))
+        .collect();
+    bev::voxelize(cfg, &frames, &mut input);
+
+    // Known-thing objects from the boxes (instance → object index).
+    let mut objects = Vec::new();
+    let mut by_instance = HashMap::new();
+    for b in &frame.boxes {
+        if let Some(&k) = label_class.get(&b.label_id) {
+            if cfg.classes[k].kind == ClassKind::Thing {
+                let c = aug.point(b.center);
+                by_instance.insert(b.instance_id, objects.len());
+                objects.push(Object {
+                    class: k,
+                    center: [c[0], c[1]],
+                    length: b.size[0] * aug.scale,
+                    width: b.size[1] * aug.scale,
+                    yaw: aug.heading(b.yaw),
+                });
+            }
+        }
+    }
+    // Points of the newest sweep in the region, with their association targets.
+    let mut points = Vec::new();
+    let mut targets = Vec::new();
+    for (p, &l) in sweeps[0].iter().zip(&labels) {
+        if !cfg.roi.contains(*p) || (aug.dropout > 0.0 && rng.unit() < aug.dropout as f64) {
+            continue;
+        }
+        let (sem, inst) = osis::io::unpack_label(l);
+        let target = match (ds.classes.group(sem), label_class.get(&sem)) {
+            (Group::Void, _) => continue,
+            (Group::Thing, Some(&k)) if cfg.classes[k].kind == ClassKind::Thing => {
+                match by_instance.get(&inst) {
+                    Some(&o) => PointTarget::Thing(o),
+                    None => continue,
+                }
+            }
+            (Group::Stuff, Some(&k)) if cfg.classes[k].kind == ClassKind::Stuff => {
+                PointTarget::Stuff(k - num_things)
+            }
+            _ => PointTarget::Unknown,
+        };
+        points.push(*p);
+        targets.push(target);
+    }
+    // Detection targets on the feature grid.
+    let (h, w) = cfg.feature_hw();
+    let cell = cfg.feature_cell();
+    let mut negatives = vec![vec![true; h * w]; num_things];
+    let mut best: HashMap<(usize, usize), (f32, Positive)> = HashMap::new();
+    for o in &objects {
+        let r = positive_radius(o);
+        let reach = r + IGNORE_BAND;
+        let col = |x: f32| ((x - cfg.roi.x[0]) / cell - 0.5).round() as i64;
+        let row = |y: f32| ((y - cfg.roi.y[0]) / cell - 0.5).round() as i64;
+        let span = (reach / cell).ceil() as i64 + 1;
+        let (c0, r0) = (col(o.center[0]), row(o.center[1]));
+        for rr in r0 - span..=r0 + span {
+            for cc in c0 - span..=c0 + span {
+                if rr < 0 || cc < 0 || rr >= h as i64 || cc >= w as i64 {
+                    continue;
+                }
+                let pix = rr as usize * w + cc as usize;
+                let px = cfg.roi.x[0] + (cc as f32 + 0.5) * cell;
+                let py = cfg.roi.y[0] + (rr as f32 + 0.5) * cell;
+                let d = (o.center[0] - px).hypot(o.center[1] - py);
+                if d < reach {
+                    negatives[o.class][pix] = false;
+                }
+                if d < r && best.get(&(o.class, pix)).is_none_or(|(bd, _)| d < *bd) {
+                    let target = [
+                        o.center[0] - px,
+                        o.center[1] - py,
+                        o.width.ln(),
+                        o.length.ln(),
+                        (2.0 * o.yaw).sin(),
+                        (2.0 * o.yaw).cos(),
+                    ];
+                    best.insert(
+                        (o.class, pix),
+                        (
+                            d,
+                            Positive {
+                                class: o.class,
+                                pixel: pix,
+                                target,
+                                yaw: o.yaw,
+                            },
+                        ),
+                    );
+                }
+            }
+        }
+    }
+    let mut positives: Vec<Positive> = best.into_values().map(|(_, p)| p).collect();
+    positives.sort_by_key(|p| (p.class, p.pixel));
+    Ok(Sample {
+        input,
+        points,
+        targets,
+        objects,
+        positives,
+        negatives,
+    })
+}

@@ -1,0 +1,85 @@
+//! A few dozen steps on one sweep reduce the loss substantially; checkpoints resume.
+
+use std::path::PathBuf;
+
+use osis_sim::sensor::Sensor;
+use osis_sim::{generate, SplitSpec};
+use osis_train::{train, TrainOptions};
+
+fn data(name: &str) -> PathBuf {
+    let root = std::env::temp_dir().join(format!("osis-train-{}-{name}", std::process::id()));
+    let spec = SplitSpec {
+        split: "train".into(),
+        seed: 3,
+        sequences: 1,
+        sweeps: 3,
+        sensor: Sensor::preset("vlp32").unwrap(),
+    };
+    generate(&spec, &root).unwrap();
+    root
+}
+
+fn options(data: PathBuf, out: PathBuf, iterations: usize) -> TrainOptions {
+    TrainOptions {
+        data,
+        preset: "tiny".into(),
+        out,
+        iterations,
+        batch: 1,
+        lr: 5e-3,
+        seed: 1,
+        checkpoint_every: 5,
+        resume: None,
+        max_points: 1500,
+        augment: false,
+        only: Some(("00".into(), 2)),
+        quiet: true,
+        command: "test".into(),
+    }
+}
+
+#[test]
+fn a_few_dozen_steps_on_one_sweep_cut_the_loss() {
+    let root = data("fit");
+    let out = root.join("tiny.safetensors");
+    let r = train(&options(root.clone(), out.clone(), 40)).unwrap();
+    assert_eq!(r.steps, 40);
+    assert!(
+        r.last_mean < 0.5 * r.first_mean,
+        "loss {} → {}",
+        r.first_mean,
+        r.last_mean
+    );
+    // The result is a valid weights file with its training record; the log and plot exist.
+    let w = osis::Weights::from_file(&out).unwrap();
+    assert_eq!(w.metadata["osis.train.step"], "40");
+    let record: serde_json::Value = serde_json::from_str(&w.metadata["osis.training"]).unwrap();
+    assert_eq!(record["iterations"], 40);
+    let csv = std::fs::read_to_string(out.with_extension("csv")).unwrap();
+    assert_eq!(csv.lines().count(), 41);
+    assert_eq!(
+        &std::fs::read(out.with_extension("png")).unwrap()[..4],
+        b"\x89PNG"
+    );
+    osis::Model::load(&out).unwrap();
+}
+
+#[test]
+fn resume_continues_from_the_checkpoint() {
+    let root = data("resume");
+    let out = root.join("r.safetensors");
+    train(&options(root.clone(), out.clone(), 10)).unwrap();
+    let mut o = options(root, out.clone(), 15);
+    o.resume = Some(out.clone());
+    let r = train(&o).unwrap();
+    assert_eq!(r.steps, 5, "steps 10..15 only");
+    let w = osis::Weights::from_file(&out).unwrap();
+    assert_eq!(w.metadata["osis.train.step"], "15");
+    let csv = std::fs::read_to_string(out.with_extension("csv")).unwrap();
+    let steps: Vec<usize> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(steps, (0..15).collect::<Vec<_>>());
+}
