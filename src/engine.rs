@@ -102,6 +102,8 @@ pub struct Session {
     history: History,
     /// The BEV input, reused from frame to frame.
     input: Vec<f32>,
+    /// Return each point's embedding φ with the segmentation (evaluation, ablations).
+    keep_embeddings: bool,
 }
 
 impl Session {
@@ -111,6 +113,7 @@ impl Session {
         Self {
             history: History::new(model.config.sweeps),
             input: Vec::new(),
+            keep_embeddings: false,
             inference,
             model,
         }
@@ -129,6 +132,11 @@ impl Session {
         inference.validate()?;
         self.inference = inference;
         Ok(())
+    }
+
+    /// Also return every point's embedding φ in [`Segmentation::embeddings`].
+    pub fn set_keep_embeddings(&mut self, on: bool) {
+        self.keep_embeddings = on;
     }
 
     /// Forget all sweeps (e.g. after a jump in time).
@@ -246,8 +254,16 @@ impl Session {
         );
         let t_end = Instant::now();
 
+        let embeddings = self.keep_embeddings.then(|| {
+            let mut all = vec![0.0; newest.num_input * f];
+            for (k, &i) in idx.iter().enumerate() {
+                all[i as usize * f..(i as usize + 1) * f].copy_from_slice(&emb[k * f..(k + 1) * f]);
+            }
+            all
+        });
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(Segmentation {
+            embeddings,
             timings: Timings {
                 voxelize_ms: ms(t_start, t_vox),
                 network_ms: ms(t_vox, t_net),
@@ -355,6 +371,7 @@ fn assemble(
         timings: Timings::default(),
         num_anchors: 0,
         num_prototypes: 0,
+        embeddings: None,
     }
 }
 

@@ -58,6 +58,9 @@ pub struct Segmentation {
     /// Number of thing anchors that survived τ (before NMS) and NMS.
     pub num_anchors: usize,
     pub num_prototypes: usize,
+    /// Per point, its embedding φ (F values, input order; zeros for ignored points), when the
+    /// session was asked for them (`Session::set_keep_embeddings`).
+    pub embeddings: Option<Vec<f32>>,
 }
 
 impl Segmentation {

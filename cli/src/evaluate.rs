@@ -18,11 +18,12 @@ pub struct PredictArgs {
     /// Where predictions go: OUT/sequences/NN/predictions/NNNNNN.label.
     #[arg(long)]
     out: PathBuf,
-    /// osis (the full method), bottomup (DBSCAN on xyz only for unknown points) or euclid
-    /// (ground removal + Euclidean clustering, no model).
+    /// osis (the full method), bottomup (DBSCAN on xyz only for unknown points), euclid
+    /// (ground removal + Euclidean clustering, no model), or the oracle study (ground truth
+    /// removes known points): oracle-points, oracle-embedding, oracle-both.
     #[arg(long, default_value = "osis")]
     method: String,
-    /// Override β of eq. (2) (osis method).
+    /// Override β of eq. (2) (osis and oracle-both).
     #[arg(long)]
     beta: Option<f32>,
 }

@@ -38,6 +38,8 @@ enum Command {
     Segment(segment::Args),
     /// Generate a Sim4D split (synthetic open-set LiDAR benchmark) in the SemanticKITTI layout.
     Sim(sim::Args),
+    /// A BEV picture of one sweep of a dataset: ground truth, and a prediction beside it.
+    Picture(sim::PictureArgs),
     /// Train a model on a dataset split, on the same network code as inference.
     Train(train::Args),
     /// Run a method over every sequence of a dataset and write SemanticKITTI predictions.
@@ -89,6 +91,7 @@ fn run(cli: Cli) -> osis::Result<()> {
         Command::Segment(args) => segment::run(args),
         Command::Sim(args) => sim::run(args),
         Command::Train(args) => train::run(args),
+        Command::Picture(args) => sim::picture(args),
         Command::Predict(args) => evaluate::run_predict(args),
         Command::Eval(args) => evaluate::run_eval(args),
         Command::Bench(args) => bench::run(args),

@@ -108,3 +108,43 @@ pub fn write_bev(
         .write_image_data(&img)
         .map_err(io_err)
 }
+
+/// Join PNG pictures of the same height left to right, with a 4-pixel grey gap.
+pub fn side_by_side(parts: &[std::path::PathBuf], out: &Path) -> osis::Result<()> {
+    let io = |p: &Path, e: String| Error::Io {
+        path: p.to_path_buf(),
+        source: std::io::Error::other(e),
+    };
+    let mut images = Vec::new();
+    for p in parts {
+        let file = std::fs::File::open(p).map_err(|e| io(p, e.to_string()))?;
+        let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+            .read_info()
+            .map_err(|e| io(p, e.to_string()))?;
+        let mut buf = vec![0; reader.output_buffer_size().unwrap_or(0)];
+        let info = reader
+            .next_frame(&mut buf)
+            .map_err(|e| io(p, e.to_string()))?;
+        buf.truncate(info.buffer_size());
+        images.push((info.width as usize, info.height as usize, buf));
+    }
+    let gap = 4;
+    let h = images.iter().map(|i| i.1).max().unwrap_or(0);
+    let w = images.iter().map(|i| i.0).sum::<usize>() + gap * images.len().saturating_sub(1);
+    let mut img = vec![90u8; w * h * 3];
+    let mut x0 = 0;
+    for (iw, ih, buf) in &images {
+        for y in 0..*ih {
+            img[(y * w + x0) * 3..][..iw * 3].copy_from_slice(&buf[y * iw * 3..][..iw * 3]);
+        }
+        x0 += iw + gap;
+    }
+    let file = std::fs::File::create(out).map_err(|e| io(out, e.to_string()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .map_err(|e| io(out, e.to_string()))?
+        .write_image_data(&img)
+        .map_err(|e| io(out, e.to_string()))
+}

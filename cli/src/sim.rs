@@ -74,3 +74,64 @@ pub fn run(args: Args) -> osis::Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct PictureArgs {
+    #[arg(long)]
+    dataset: PathBuf,
+    #[arg(long, default_value = "00")]
+    sequence: String,
+    #[arg(long, default_value_t = 0)]
+    sweep: usize,
+    /// Predictions root (from `osis predict`): drawn to the right of the ground truth.
+    #[arg(long)]
+    predictions: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// `osis picture`: a BEV picture of one sweep's ground truth (and, beside it, a prediction),
+/// coloured by group and instance.
+pub fn picture(a: PictureArgs) -> osis::Result<()> {
+    let ds = Dataset::open(&a.dataset)?;
+    let frame = ds.frame(&a.sequence, a.sweep)?;
+    let gt = frame
+        .labels
+        .clone()
+        .ok_or_else(|| Error::InvalidArgument("the sweep has no labels".into()))?;
+    let cfg = ModelConfig::default_preset();
+    let mut panels = vec![gt];
+    if let Some(p) = &a.predictions {
+        let path = p
+            .join("sequences")
+            .join(&a.sequence)
+            .join("predictions")
+            .join(format!("{:06}.label", a.sweep));
+        panels.push(osis::io::read_labels(&path, Some(frame.points.len()))?);
+    }
+    // Predicted "unknown" has no entry of its own in the class table: draw it as the unknown group.
+    let mut table = ds.classes.clone();
+    table.labels.push(osis::dataset::LabelInfo {
+        id: table.unknown_label_id,
+        name: "unknown".into(),
+        group: osis::dataset::Group::Unknown,
+    });
+    let tmp: Vec<PathBuf> = (0..panels.len())
+        .map(|k| a.out.with_extension(format!("part{k}.png")))
+        .collect();
+    for (labels, path) in panels.iter().zip(&tmp) {
+        picture::write_bev(
+            path,
+            &cfg,
+            frame.points.xyz(),
+            |i| Some(picture::ground_truth_colour(&table, labels[i])),
+            |i| osis::io::unpack_label(labels[i]).1 != 0,
+        )?;
+    }
+    picture::side_by_side(&tmp, &a.out)?;
+    for p in tmp {
+        let _ = std::fs::remove_file(p);
+    }
+    println!("wrote {}", a.out.display());
+    Ok(())
+}

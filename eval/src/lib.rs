@@ -21,6 +21,18 @@ pub enum Method {
     BottomUp,
     /// Ground removal, then Euclidean clustering of everything else; no model.
     Euclid(EuclidParams),
+    /// The paper's oracle study: ground truth removes the known points, then DBSCAN clusters the
+    /// rest on the given features (points, embeddings or both).
+    Oracle(OracleFeatures),
+}
+
+/// Features of the oracle study's DBSCAN.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum OracleFeatures {
+    Points,
+    Embedding,
+    /// β of the model (or --beta).
+    Both(Option<f32>),
 }
 
 impl Method {
@@ -29,8 +41,11 @@ impl Method {
             "osis" => Ok(Method::Osis { beta }),
             "bottomup" => Ok(Method::BottomUp),
             "euclid" => Ok(Method::Euclid(EuclidParams::default())),
+            "oracle-points" => Ok(Method::Oracle(OracleFeatures::Points)),
+            "oracle-embedding" => Ok(Method::Oracle(OracleFeatures::Embedding)),
+            "oracle-both" => Ok(Method::Oracle(OracleFeatures::Both(beta))),
             other => Err(Error::InvalidArgument(format!(
-                "unknown method `{other}`; methods: osis, bottomup, euclid"
+                "unknown method `{other}`; methods: osis, bottomup, euclid, oracle-points, oracle-embedding, oracle-both"
             ))),
         }
     }
@@ -132,6 +147,55 @@ pub fn euclid(points: &[[f32; 3]], p: &EuclidParams) -> (Vec<bool>, Vec<i32>) {
     (ground, out)
 }
 
+/// The oracle study on one sweep: ground-truth known points keep their ground-truth labels;
+/// the other points the model segmented are clustered by DBSCAN on the chosen features, and
+/// clusters of at least `min_unknown_points` become unknown instances.
+fn oracle(
+    table: &osis::dataset::ClassTable,
+    gt: &[u32],
+    cloud: &osis::io::PointCloud,
+    seg: &osis::Segmentation,
+    inf: &osis::InferenceConfig,
+    features: OracleFeatures,
+) -> Result<Vec<u32>> {
+    let emb = seg
+        .embeddings
+        .as_ref()
+        .expect("the session keeps embeddings");
+    let f = emb.len() / gt.len().max(1);
+    let beta = match features {
+        OracleFeatures::Points => 1.0,
+        OracleFeatures::Embedding => 0.0,
+        OracleFeatures::Both(b) => b.unwrap_or(inf.beta),
+    };
+    let (sb, se) = (beta.sqrt(), (1.0 - beta).sqrt());
+    let mut out = vec![0u32; gt.len()];
+    let mut rest = Vec::new();
+    let mut feats = Vec::new();
+    for (i, (p, &g)) in cloud.xyz().zip(gt).enumerate() {
+        let group = table.group(g & 0xFFFF);
+        if matches!(group, Group::Thing | Group::Stuff) {
+            out[i] = g;
+        } else if group != Group::Void && seg.class_ids[i] != CLASS_IGNORED {
+            rest.push(i);
+            feats.extend(p.iter().map(|v| v * sb));
+            feats.extend(emb[i * f..(i + 1) * f].iter().map(|v| v * se));
+        }
+    }
+    let labels = dbscan(&feats, 3 + f, inf.dbscan_eps, inf.dbscan_min_points)?;
+    let mut sizes = std::collections::HashMap::new();
+    for &l in &labels {
+        *sizes.entry(l).or_insert(0usize) += 1;
+    }
+    for (k, &i) in rest.iter().enumerate() {
+        let l = labels[k];
+        if l >= 0 && sizes[&l] >= inf.min_unknown_points.max(1) {
+            out[i] = pack_label(table.unknown_label_id, (l + 1) as u32)?;
+        }
+    }
+    Ok(out)
+}
+
 /// Statistics of a prediction run.
 #[derive(Debug, Default)]
 pub struct PredictReport {
@@ -173,6 +237,7 @@ pub fn predict(
                     _ => {}
                 }
                 s.set_inference(inf)?;
+                s.set_keep_embeddings(matches!(method, Method::Oracle(_)));
                 Some(s)
             }
             (None, _) if method.needs_model() => {
@@ -185,6 +250,26 @@ pub fn predict(
         for (i, pose) in poses.iter().enumerate() {
             let frame = ds.frame(seq, i)?;
             let labels: Vec<u32> = match (&mut session, method) {
+                (Some(s), Method::Oracle(features)) => {
+                    s.push_sweep(
+                        &frame.points.data,
+                        frame.points.stride,
+                        i as i64 * 100_000_000,
+                        Some(pose),
+                    )?;
+                    let seg = s.segment()?;
+                    let gt = frame.labels.as_ref().ok_or_else(|| {
+                        Error::InvalidArgument(format!("the oracle needs labels ({seq}/{i})"))
+                    })?;
+                    oracle(
+                        &ds.classes,
+                        gt,
+                        &frame.points,
+                        &seg,
+                        s.inference(),
+                        *features,
+                    )?
+                }
                 (Some(s), _) => {
                     s.push_sweep(
                         &frame.points.data,

@@ -114,6 +114,7 @@ run "osis sim (eval data)" "$osis" sim --split val --seed 11 --sequences 2 --swe
 run "osis predict --method euclid" "$osis" predict --dataset "$ev/val" --method euclid --out "$ev/euclid"
 run "osis predict --method osis" "$osis" predict --dataset "$ev/val" --weights "$work/default.safetensors" --out "$ev/osis"
 run "osis predict --method bottomup" "$osis" predict --dataset "$ev/val" --weights "$work/default.safetensors" --method bottomup --out "$ev/bottomup"
+run "osis predict --method oracle-both" "$osis" predict --dataset "$ev/val" --weights "$work/default.safetensors" --method oracle-both --out "$ev/oracle"
 run "pytest tests/eval" env EVAL_ROOT="$ev" OSIS="$osis" "$venv/bin/python" -m pytest -q tests/eval
 
 echo "c-side: $passed passed, $failed failed"

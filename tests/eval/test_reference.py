@@ -60,3 +60,5 @@ def test_same_numbers(method, min_points, rng):
         assert abs(ours[k] - ref[k]) < 1e-6, (k, ours[k], ref[k])
     if method == "euclid":
         assert ours["unknown_UQ"] > 0, "the geometric baseline finds unknown objects"
+    if method in ("oracle", "perturbed"):
+        assert ours["thing_PQ"] > 50, "ground-truth known points score as known things"
