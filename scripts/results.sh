@@ -36,7 +36,27 @@ for m in ("oracle-points", "oracle-embedding", "oracle-both"):
     j = json.load(open(f"{w}/test-{m}.json"))
     print(f"  {m:<18} UQ {j['unknown_UQ']:.1f}  RQ {j['unknown_RQ']:.1f}  SQ {j['unknown_SQ']:.1f}")
 print("beta sweep (test):")
-for b in ("0.0", "0.25", "0.5", "0.75", "1.0"):
+betas = ("0.0", "0.25", "0.5", "0.75", "1.0")
+uq = []
+for b in betas:
     j = json.load(open(f"{w}/test-beta-{b}.json"))
-    print(f"  beta {b:<5} UQ {j['unknown_UQ']:.1f}  thing PQ {j['thing_PQ']:.1f}")
+    uq.append(j["unknown_UQ"])
+    print(f"  beta {b:<5} UQ {j['unknown_UQ']:.1f}  RQ {j['unknown_RQ']:.1f}  SQ {j['unknown_SQ']:.1f}")
+# The β plot: UQ against β, as an SVG with its axes labelled.
+W, H, M = 480, 300, 50
+top = max(10.0, (max(uq) // 10 + 1) * 10)
+px = lambda b: M + float(b) * (W - 2 * M)
+py = lambda u: H - M - u / top * (H - 2 * M)
+pts = " ".join(f"{px(b):.1f},{py(u):.1f}" for b, u in zip(betas, uq))
+grid = "".join(f'<line x1="{M}" y1="{py(v):.1f}" x2="{W-M}" y2="{py(v):.1f}" stroke="#ddd"/><text x="{M-8}" y="{py(v)+4:.1f}" text-anchor="end" font-size="11">{v:.0f}</text>' for v in range(0, int(top) + 1, max(1, int(top) // 5)))
+ticks = "".join(f'<text x="{px(b):.1f}" y="{H-M+16}" text-anchor="middle" font-size="11">{b}</text>' for b in betas)
+dots = "".join(f'<circle cx="{px(b):.1f}" cy="{py(u):.1f}" r="3" fill="#1f77b4"/>' for b, u in zip(betas, uq))
+svg = (f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif">'
+       f'<rect width="{W}" height="{H}" fill="white"/>{grid}{ticks}'
+       f'<polyline points="{pts}" fill="none" stroke="#1f77b4" stroke-width="2"/>{dots}'
+       f'<text x="{W/2}" y="{H-10}" text-anchor="middle" font-size="12">β (weight of the 3D distance in eq. 2)</text>'
+       f'<text x="14" y="{H/2}" text-anchor="middle" font-size="12" transform="rotate(-90 14 {H/2})">unknown UQ on Sim4D test (%)</text>'
+       f'<text x="{W/2}" y="20" text-anchor="middle" font-size="13">OSIS: UQ against β</text></svg>')
+open(f"{w}/beta-sweep.svg", "w").write(svg)
+print(f"wrote {w}/beta-sweep.svg")
 PY

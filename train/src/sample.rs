@@ -99,12 +99,14 @@ impl Augment {
     }
 }
 
-/// Radius (m) within which a feature pixel centre is a positive for an object, and the band
-/// beyond it where pixels are neither positive nor negative.
+/// Radius (m) within which a feature pixel centre is a positive for an object; beyond it, a
+/// band (and the object's box) where pixels are neither positive nor negative.
 pub fn positive_radius(o: &Object) -> f32 {
     (0.5 * o.length.min(o.width)).max(0.8)
 }
 const IGNORE_BAND: f32 = 1.0;
+/// Margin around an object's box within which no pixel is a negative.
+const BOX_MARGIN: f32 = 0.5;
 
 /// Build sample `i` of sequence `seq` (with the T − 1 sweeps before it as history).
 pub fn build(
@@ -204,7 +206,11 @@ pub fn build(
         let reach = r + IGNORE_BAND;
         let col = |x: f32| ((x - cfg.roi.x[0]) / cell - 0.5).round() as i64;
         let row = |y: f32| ((y - cfg.roi.y[0]) / cell - 0.5).round() as i64;
-        let span = (reach / cell).ceil() as i64 + 1;
+        // Pixels inside the box (dilated by BOX_MARGIN) are never negatives: they look like the
+        // object, and hard-negative mining would pick exactly them.
+        let (sy, cy) = o.yaw.sin_cos();
+        let cover = reach.max(0.5 * o.length.hypot(o.width) + BOX_MARGIN);
+        let span = (cover / cell).ceil() as i64 + 1;
         let (c0, r0) = (col(o.center[0]), row(o.center[1]));
         for rr in r0 - span..=r0 + span {
             for cc in c0 - span..=c0 + span {
@@ -214,8 +220,12 @@ pub fn build(
                 let pix = rr as usize * w + cc as usize;
                 let px = cfg.roi.x[0] + (cc as f32 + 0.5) * cell;
                 let py = cfg.roi.y[0] + (rr as f32 + 0.5) * cell;
-                let d = (o.center[0] - px).hypot(o.center[1] - py);
-                if d < reach {
+                let (ex, ey) = (px - o.center[0], py - o.center[1]);
+                let (along, across) = (ex * cy + ey * sy, -ex * sy + ey * cy);
+                let inside = along.abs() < 0.5 * o.length + BOX_MARGIN
+                    && across.abs() < 0.5 * o.width + BOX_MARGIN;
+                let d = ex.hypot(ey);
+                if d < reach || inside {
                     negatives[o.class][pix] = false;
                 }
                 if d < r && best.get(&(o.class, pix)).is_none_or(|(bd, _)| d < *bd) {
