@@ -92,21 +92,7 @@ pub fn write_bev(
             img[(row * w + col) * 3..][..3].copy_from_slice(&colour);
         }
     }
-    let file = std::fs::File::create(path).map_err(|e| Error::Io {
-        path: path.to_path_buf(),
-        source: e,
-    })?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let io_err = |e: png::EncodingError| Error::Io {
-        path: path.to_path_buf(),
-        source: std::io::Error::other(e.to_string()),
-    };
-    enc.write_header()
-        .map_err(io_err)?
-        .write_image_data(&img)
-        .map_err(io_err)
+    write_rgb(path, w, h, &img)
 }
 
 /// Join PNG pictures of the same height left to right, with a 4-pixel grey gap.
@@ -139,12 +125,21 @@ pub fn side_by_side(parts: &[std::path::PathBuf], out: &Path) -> osis::Result<()
         }
         x0 += iw + gap;
     }
-    let file = std::fs::File::create(out).map_err(|e| io(out, e.to_string()))?;
+    write_rgb(out, w, h, &img)
+}
+
+/// Write an 8-bit RGB image (`w × h × 3` bytes, row-major) as PNG.
+fn write_rgb(path: &Path, w: usize, h: usize, img: &[u8]) -> osis::Result<()> {
+    let io = |e: String| Error::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e),
+    };
+    let file = std::fs::File::create(path).map_err(|e| io(e.to_string()))?;
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     enc.write_header()
-        .map_err(|e| io(out, e.to_string()))?
-        .write_image_data(&img)
-        .map_err(|e| io(out, e.to_string()))
+        .map_err(|e| io(e.to_string()))?
+        .write_image_data(img)
+        .map_err(|e| io(e.to_string()))
 }
