@@ -415,6 +415,17 @@ mod tests {
             .collect()
     }
 
+    /// The vehicle class's result for one scan of `scene()` predicted as `pred`.
+    fn vehicle(pred: &[u32], min_points: u64) -> metrics::ClassResult {
+        let mut e = Evaluator::new(table(), min_points);
+        e.add_scan(&scene(), pred).unwrap();
+        e.summary()
+            .classes
+            .into_iter()
+            .find(|c| c.name == "vehicle")
+            .unwrap()
+    }
+
     #[test]
     fn a_perfect_prediction_scores_100() {
         let mut e = Evaluator::new(table(), 1);
@@ -434,28 +445,15 @@ mod tests {
         for p in pred.iter_mut().skip(10).take(3) {
             *p = lab(1, 7);
         }
-        let mut e = Evaluator::new(table(), 1);
-        e.add_scan(&scene(), &pred).unwrap();
-        let v = e
-            .summary()
-            .classes
-            .into_iter()
-            .find(|c| c.name == "vehicle")
-            .unwrap();
-        assert_eq!((v.counts.tp, v.counts.fp, v.counts.fn_), (1, 2, 1)); // #2 matched; halves FP; #1 FN
-                                                                         // Split 4 + 2: the 4-point part has IoU 4/6 > 0.5 and matches.
+        let v = vehicle(&pred, 1);
+        // #2 matched; both halves FP; #1 FN.
+        assert_eq!((v.counts.tp, v.counts.fp, v.counts.fn_), (1, 2, 1));
+        // Split 4 + 2: the 4-point part has IoU 4/6 > 0.5 and matches.
         let mut pred = perfect();
         for p in pred.iter_mut().skip(10).take(2) {
             *p = lab(1, 7);
         }
-        let mut e = Evaluator::new(table(), 1);
-        e.add_scan(&scene(), &pred).unwrap();
-        let v = e
-            .summary()
-            .classes
-            .into_iter()
-            .find(|c| c.name == "vehicle")
-            .unwrap();
+        let v = vehicle(&pred, 1);
         assert_eq!((v.counts.tp, v.counts.fp, v.counts.fn_), (2, 1, 0));
         assert!((v.counts.iou_sum - (1.0 + 4.0 / 6.0)).abs() < 1e-12);
         let q = v.quality;
@@ -490,14 +488,7 @@ mod tests {
         pred[1] = lab(1, 8);
         pred[2] = lab(1, 8);
         for (minp, want) in [(1, (1, 1, 1)), (5, (1, 0, 0))] {
-            let mut e = Evaluator::new(table(), minp);
-            e.add_scan(&scene(), &pred).unwrap();
-            let v = e
-                .summary()
-                .classes
-                .into_iter()
-                .find(|c| c.name == "vehicle")
-                .unwrap();
+            let v = vehicle(&pred, minp);
             assert_eq!(
                 (v.counts.tp, v.counts.fp, v.counts.fn_),
                 want,
