@@ -1,17 +1,17 @@
 //! The residual feature-pyramid backbone (paper, "Backbone network"): residual stages at 1/4,
 //! 1/8 and 1/16 of the input, upsampled to 1/4 and fused by residual (additive) connections.
 
-use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, VarBuilder};
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
 
-use super::layers::{conv1x1, upsample2, ConvBn, ResBlock};
+use super::layers::{upsample2, ConvBn, ResBlock};
 use crate::config::ModelConfig;
 
 #[derive(Clone, Debug)]
 pub struct Backbone {
     stem: ConvBn,
     stages: Vec<Vec<ResBlock>>,
-    laterals: Vec<Conv2d>,
+    laterals: Vec<ConvBn>,
 }
 
 impl Backbone {
@@ -37,7 +37,11 @@ impl Backbone {
                 })
                 .collect::<Result<Vec<_>>>()?;
             stages.push(stage);
-            laterals.push(conv1x1(vb.pp(format!("lateral{s}")), width, b.fpn_width)?);
+            laterals.push(ConvBn::plain_1x1(
+                vb.pp(format!("lateral{s}")),
+                width,
+                b.fpn_width,
+            )?);
             cin = width;
         }
         Ok(Self {
@@ -55,7 +59,11 @@ impl Backbone {
                 .iter()
                 .map(|st| st.iter().map(ResBlock::fold).collect())
                 .collect::<Result<_>>()?,
-            laterals: self.laterals.clone(),
+            laterals: self
+                .laterals
+                .iter()
+                .map(ConvBn::fold)
+                .collect::<Result<_>>()?,
         })
     }
 
@@ -70,9 +78,9 @@ impl Backbone {
             scales.push(x.clone());
         }
         // Top-down: start at 1/16 and add each finer lateral to the upsampled coarser map.
-        let mut fused = self.laterals[2].forward(&scales[2])?;
+        let mut fused = self.laterals[2].forward_t(&scales[2], train)?;
         for s in (0..2).rev() {
-            fused = (self.laterals[s].forward(&scales[s])? + upsample2(&fused)?)?;
+            fused = self.laterals[s].forward_add(&scales[s], &upsample2(&fused)?, train)?;
         }
         Ok(fused)
     }

@@ -1,9 +1,9 @@
 //! The detection head and the embedding head (paper, "Detection head", "Embedding head").
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Conv2d, Linear, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 
-use super::layers::{conv1x1, ConvBn};
+use super::layers::ConvBn;
 use crate::config::{ModelConfig, DET_OUTPUTS};
 
 /// `head_layers` 3×3 ConvBn+ReLU layers, shared shape of both heads' trunks.
@@ -32,14 +32,14 @@ fn fold_trunk(layers: &[ConvBn]) -> Result<Vec<ConvBn>> {
 #[derive(Clone, Debug)]
 pub struct DetectionHead {
     layers: Vec<ConvBn>,
-    out: Conv2d,
+    out: ConvBn,
 }
 
 impl DetectionHead {
     pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
         Ok(Self {
             layers: trunk(vb.pp("layers"), cfg)?,
-            out: conv1x1(
+            out: ConvBn::plain_1x1(
                 vb.pp("out"),
                 cfg.backbone.head_width,
                 DET_OUTPUTS * cfg.num_things(),
@@ -50,12 +50,13 @@ impl DetectionHead {
     pub fn fold(&self) -> Result<Self> {
         Ok(Self {
             layers: fold_trunk(&self.layers)?,
-            out: self.out.clone(),
+            out: self.out.fold()?,
         })
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.out.forward(&run_trunk(&self.layers, x, train)?)
+        self.out
+            .forward_t(&run_trunk(&self.layers, x, train)?, train)
     }
 }
 
@@ -66,8 +67,8 @@ impl DetectionHead {
 #[derive(Clone, Debug)]
 pub struct EmbeddingHead {
     layers: Vec<ConvBn>,
-    point: Conv2d,
-    thing: Conv2d,
+    point: ConvBn,
+    thing: ConvBn,
     stuff: Linear,
     unknown: Tensor,
     num_stuff: usize,
@@ -92,8 +93,8 @@ impl EmbeddingHead {
         let num_stuff = cfg.num_stuff();
         Ok(Self {
             layers: trunk(vb.pp("layers"), cfg)?,
-            point: conv1x1(vb.pp("point"), hw, f * cfg.z_bins)?,
-            thing: conv1x1(vb.pp("thing"), hw, f + 1)?,
+            point: ConvBn::plain_1x1(vb.pp("point"), hw, f * cfg.z_bins)?,
+            thing: ConvBn::plain_1x1(vb.pp("thing"), hw, f + 1)?,
             stuff: candle_nn::linear(cfg.backbone.fpn_width, num_stuff * (f + 1), vb.pp("stuff"))?,
             unknown: vb.get_with_hints(1, "unknown_score", candle_nn::Init::Const(-(f as f64)))?,
             num_stuff,
@@ -103,6 +104,8 @@ impl EmbeddingHead {
     pub fn fold(&self) -> Result<Self> {
         Ok(Self {
             layers: fold_trunk(&self.layers)?,
+            point: self.point.fold()?,
+            thing: self.thing.fold()?,
             ..self.clone()
         })
     }
@@ -117,8 +120,8 @@ impl EmbeddingHead {
             .forward(&pooled)?
             .reshape((n, self.num_stuff, ()))?;
         Ok(EmbeddingOutput {
-            point: self.point.forward(&t)?,
-            thing: self.thing.forward(&t)?,
+            point: self.point.forward_t(&t, train)?,
+            thing: self.thing.forward_t(&t, train)?,
             stuff,
             unknown: self.unknown.clone(),
         })

@@ -1,18 +1,22 @@
 //! Building blocks: a convolution followed by batch-norm (foldable for inference), a residual
 //! block, and a nearest-neighbour 2× upsample whose gradient is correct in candle 0.11.
 
-use candle_core::{Module, ModuleT, Result, Tensor};
+use candle_core::{ModuleT, Result, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, VarBuilder};
+
+use super::conv::{self, ConvShape, FusedConv};
 
 const BN_EPS: f64 = 1e-5;
 
-/// conv (no bias) → batch-norm → optional ReLU. After [`ConvBn::fold`] the batch-norm is merged
-/// into the convolution's weight and bias, which is what inference runs.
+/// conv → batch-norm (or a bias) → optional ReLU. After [`ConvBn::fold`] the batch-norm is merged
+/// into the convolution's weight and bias and the layer runs as one fused kernel pass (bias,
+/// residual add and ReLU included), which is what inference runs.
 #[derive(Clone, Debug)]
 pub struct ConvBn {
     conv: Conv2d,
     bn: Option<BatchNorm>,
     relu: bool,
+    fused: Option<FusedConv>,
 }
 
 impl ConvBn {
@@ -41,46 +45,95 @@ impl ConvBn {
             conv,
             bn: Some(bn),
             relu,
+            fused: None,
+        })
+    }
+
+    /// A 1×1 convolution with a bias and no batch-norm (tensors `weight`, `bias` under `vb`).
+    pub fn plain_1x1(vb: VarBuilder, cin: usize, cout: usize) -> Result<Self> {
+        Ok(Self {
+            conv: candle_nn::conv2d(cin, cout, 1, Conv2dConfig::default(), vb)?,
+            bn: None,
+            relu: false,
+            fused: None,
+        })
+    }
+
+    fn shape(&self) -> Result<ConvShape> {
+        let (cout, cin, k, _) = self.conv.weight().dims4()?;
+        let cfg = self.conv.config();
+        Ok(ConvShape {
+            cin,
+            cout,
+            kernel: k,
+            stride: cfg.stride,
+            pad: cfg.padding,
         })
     }
 
     /// Merge batch-norm into the convolution: w' = w·γ/√(var+ε), b' = β − mean·γ/√(var+ε).
     pub fn fold(&self) -> Result<Self> {
-        let Some(bn) = &self.bn else {
-            return Ok(self.clone());
+        let conv = match &self.bn {
+            None => self.conv.clone(),
+            Some(bn) => {
+                let (gamma, beta) = bn
+                    .weight_and_bias()
+                    .expect("ConvBn always builds an affine batch-norm");
+                let scale = (gamma / (bn.running_var() + bn.eps())?.sqrt()?)?;
+                let w = self.conv.weight();
+                let cout = w.dim(0)?;
+                let w = w.broadcast_mul(&scale.reshape((cout, 1, 1, 1))?)?;
+                let b = (beta - (bn.running_mean() * &scale)?)?;
+                Conv2d::new(w, Some(b), *self.conv.config())
+            }
         };
-        let (gamma, beta) = bn
-            .weight_and_bias()
-            .expect("ConvBn always builds an affine batch-norm");
-        let scale = (gamma / (bn.running_var() + bn.eps())?.sqrt()?)?;
-        let w = self.conv.weight();
-        let cout = w.dim(0)?;
-        let w = w.broadcast_mul(&scale.reshape((cout, 1, 1, 1))?)?;
-        let b = (beta - (bn.running_mean() * &scale)?)?;
-        let conv = Conv2d::new(w, Some(b), *self.conv.config());
+        let fused = FusedConv::new(self.shape()?, conv.weight(), conv.bias())?;
         Ok(Self {
             conv,
             bn: None,
             relu: self.relu,
+            fused,
         })
     }
 
-    /// Conv + BN without the ReLU (for the second conv of a residual block).
-    fn forward_linear(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.conv.forward(x)?;
-        match &self.bn {
-            Some(bn) => bn.forward_t(&y, train),
-            None => Ok(y),
+    /// `relu?(bn(conv(x)) + residual?)`; one fused pass once folded, outside training.
+    fn apply(
+        &self,
+        x: &Tensor,
+        train: bool,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        if let (Some(f), false) = (&self.fused, train) {
+            if x.dtype() == candle_core::DType::F32 && x.device().is_cpu() {
+                return f.apply(x, residual, relu);
+            }
         }
-    }
-
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.forward_linear(x, train)?;
-        if self.relu {
+        let cfg = self.conv.config();
+        let mut y = conv::conv2d(x, self.conv.weight(), cfg.stride, cfg.padding)?;
+        if let Some(b) = self.conv.bias() {
+            y = y.broadcast_add(&b.reshape((1, (), 1, 1))?)?;
+        }
+        if let Some(bn) = &self.bn {
+            y = bn.forward_t(&y, train)?;
+        }
+        if let Some(r) = residual {
+            y = (y + r)?;
+        }
+        if relu {
             y.relu()
         } else {
             Ok(y)
         }
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.apply(x, train, None, self.relu)
+    }
+
+    /// `self(x) + residual` (no ReLU, whatever the layer's own setting).
+    pub fn forward_add(&self, x: &Tensor, residual: &Tensor, train: bool) -> Result<Tensor> {
+        self.apply(x, train, Some(residual), false)
     }
 }
 
@@ -113,12 +166,12 @@ impl ResBlock {
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.b.forward_linear(&self.a.forward_t(x, train)?, train)?;
         let s = match &self.skip {
-            Some(skip) => skip.forward_linear(x, train)?,
+            Some(skip) => skip.forward_t(x, train)?,
             None => x.clone(),
         };
-        (y + s)?.relu()
+        let y = self.a.forward_t(x, train)?;
+        self.b.apply(&y, train, Some(&s), true)
     }
 }
 
@@ -129,9 +182,4 @@ pub fn upsample2(x: &Tensor) -> Result<Tensor> {
     x.reshape((n, c, h, 1, w, 1))?
         .broadcast_as((n, c, h, 2, w, 2))?
         .reshape((n, c, 2 * h, 2 * w))
-}
-
-/// A 1×1 convolution with bias.
-pub fn conv1x1(vb: VarBuilder, cin: usize, cout: usize) -> Result<Conv2d> {
-    candle_nn::conv2d(cin, cout, 1, Conv2dConfig::default(), vb)
 }

@@ -3,6 +3,7 @@
 //! inference (a [`Network::fold`]ed copy with batch-norm merged into the convolutions).
 
 mod backbone;
+pub mod conv;
 mod heads;
 mod layers;
 

@@ -1,0 +1,1048 @@
+//! The CPU convolution the network runs on, in place of candle 0.11's (which reaches a quarter of
+//! its own matmul speed here, and whose input gradient goes through a naive transposed conv).
+//!
+//! Forward: a direct convolution on NCHW tensors. Weights are packed once per layer as
+//! `[cout / 4][cin][ky][kx][4]`; the input is zero-padded and split into `stride` column phases, so
+//! every tap of a stride-2 kernel is a contiguous load. The register tile is 4 output channels ×
+//! 24 output pixels (12 AVX2 accumulators, one FMA per weight broadcast and input vector); rows
+//! are spread over the current rayon pool. Bias (with batch-norm folded into it), a residual
+//! add and the ReLU are applied while the tile is still in registers' reach.
+//!
+//! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
+//! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
+//!
+//! Shapes other than 1×1 / 3×3 kernels with stride 1 or 2, dtypes other than f32 and devices
+//! other than the CPU go through candle's own convolution, which stays the reference.
+
+use std::cell::RefCell;
+use std::sync::Arc;
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+const LANES: usize = 8;
+/// Output channels per register tile.
+const NJ: usize = 4;
+/// 8-wide vectors of output pixels per register tile.
+const NV: usize = 3;
+
+/// The geometry of one convolution layer (square kernel, same stride and padding on both axes).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvShape {
+    pub cin: usize,
+    pub cout: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl ConvShape {
+    /// Whether the kernels of this module cover this shape (otherwise candle's conv runs).
+    pub fn supported(&self) -> bool {
+        matches!(self.kernel, 1 | 3)
+            && matches!(self.stride, 1 | 2)
+            && self.pad < self.kernel
+            && self.cin > 0
+            && self.cout > 0
+    }
+
+    pub fn out_hw(&self, h: usize, w: usize) -> Result<(usize, usize)> {
+        let (k, s, p) = (self.kernel, self.stride, self.pad);
+        if h + 2 * p < k || w + 2 * p < k {
+            bail!("conv input {h}×{w} is smaller than the {k}×{k} kernel with padding {p}");
+        }
+        Ok(((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1))
+    }
+
+    fn taps(&self) -> usize {
+        self.kernel * self.kernel
+    }
+
+    /// FLOPs of one image (multiply and add counted separately).
+    pub fn flops(&self, ho: usize, wo: usize) -> f64 {
+        2.0 * (self.cin * self.taps() * self.cout * ho * wo) as f64
+    }
+}
+
+/// A layer's weights in the kernel's layout, with its bias (zeros when it has none).
+#[derive(Debug)]
+pub struct PackedConv {
+    shape: ConvShape,
+    weights: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl PackedConv {
+    /// `weight`: (cout, cin, k, k) row-major; `bias`: cout values.
+    pub fn new(shape: ConvShape, weight: &[f32], bias: Option<&[f32]>) -> Self {
+        let (cin, cout, taps) = (shape.cin, shape.cout, shape.taps());
+        assert_eq!(weight.len(), cout * cin * taps, "weight size");
+        let blocks = cout.div_ceil(NJ);
+        let mut weights = vec![0.0; blocks * cin * taps * NJ];
+        for co in 0..cout {
+            let (b, j) = (co / NJ, co % NJ);
+            for ci in 0..cin {
+                for t in 0..taps {
+                    weights[((b * cin + ci) * taps + t) * NJ + j] =
+                        weight[(co * cin + ci) * taps + t];
+                }
+            }
+        }
+        let bias = match bias {
+            Some(b) => {
+                assert_eq!(b.len(), cout, "bias size");
+                b.to_vec()
+            }
+            None => vec![0.0; cout],
+        };
+        Self {
+            shape,
+            weights,
+            bias,
+        }
+    }
+
+    pub fn shape(&self) -> ConvShape {
+        self.shape
+    }
+}
+
+thread_local! {
+    /// The padded, phase-split input of the calling thread, reused from call to call.
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Geometry of the prepared input of one image: `[ci][phase][row][col]`.
+#[derive(Clone, Copy)]
+struct Prep {
+    wq: usize,
+    plane: usize,
+    image: usize,
+}
+
+impl Prep {
+    fn new(shape: &ConvShape, ho: usize, wo: usize) -> Self {
+        let (k, s) = (shape.kernel, shape.stride);
+        let wq = wo.div_ceil(LANES) * LANES + (k - 1) / s;
+        let plane = ((ho - 1) * s + k) * wq;
+        Self {
+            wq,
+            plane,
+            image: shape.cin * s * plane,
+        }
+    }
+}
+
+/// Zero-pad one image (cin, h, w) and split its columns into `stride` phases.
+fn prepare(shape: &ConvShape, x: &[f32], h: usize, w: usize, prep: Prep, dst: &mut [f32]) {
+    let (s, p) = (shape.stride, shape.pad);
+    let rows = prep.plane / prep.wq;
+    dst.par_chunks_mut(s * prep.plane)
+        .zip(x.par_chunks(h * w))
+        .for_each(|(d, src)| {
+            d.fill(0.0);
+            for ph in 0..s {
+                // Column c of phase ph holds input column c·s + ph − p.
+                let lo = (p.saturating_sub(ph)).div_ceil(s);
+                let hi = if w + p > ph {
+                    ((w - 1 + p - ph) / s + 1).min(prep.wq)
+                } else {
+                    0
+                };
+                for r in 0..rows {
+                    let Some(iy) = r.checked_sub(p).filter(|&iy| iy < h) else {
+                        continue;
+                    };
+                    let row = &src[iy * w..(iy + 1) * w];
+                    let out = &mut d[ph * prep.plane + r * prep.wq..][..prep.wq];
+                    if s == 1 {
+                        out[lo..hi].copy_from_slice(&row[lo + ph - p..hi + ph - p]);
+                    } else {
+                        for c in lo..hi {
+                            out[c] = row[c * s + ph - p];
+                        }
+                    }
+                }
+            }
+        });
+}
+
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut f32);
+// SAFETY: every task writes a disjoint set of output elements.
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+
+impl SyncPtr {
+    /// (A method, so that closures capture the whole `Sync` wrapper, not its raw field.)
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One register tile: `acc[j][v·8 + l]` = output channel `cb·4 + j`, pixel `x0 + v·8 + l` of the
+/// row whose first input row (phase 0) starts at `src`.
+///
+/// # Safety
+/// `src` must address a prepared image laid out as `prep` with at least `cin` channels and the
+/// tile's rows and columns inside it; `w` must hold `cin · K² · NJ` packed weights.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)] // j and i index the accumulators and the loads together
+unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
+    src: *const f32,
+    prep: Prep,
+    cin: usize,
+    w: *const f32,
+    acc_out: &mut [[f32; LANES * NV]; NJ],
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm256_setzero_ps(); V]; NJ];
+    let mut wp = w;
+    for ci in 0..cin {
+        let base = src.add(ci * S * prep.plane);
+        for ky in 0..K {
+            for kx in 0..K {
+                let p = base.add((kx % S) * prep.plane + ky * prep.wq + kx / S);
+                let mut v = [_mm256_setzero_ps(); V];
+                for (i, vi) in v.iter_mut().enumerate() {
+                    *vi = _mm256_loadu_ps(p.add(i * LANES));
+                }
+                for (j, aj) in acc.iter_mut().enumerate() {
+                    let wv = _mm256_broadcast_ss(&*wp.add(j));
+                    for i in 0..V {
+                        aj[i] = _mm256_fmadd_ps(wv, v[i], aj[i]);
+                    }
+                }
+                wp = wp.add(NJ);
+            }
+        }
+    }
+    for j in 0..NJ {
+        for i in 0..V {
+            _mm256_storeu_ps(acc_out[j].as_mut_ptr().add(i * LANES), acc[j][i]);
+        }
+    }
+}
+
+/// The same tile in portable Rust (the compiler vectorises the 8-wide lanes).
+///
+/// # Safety
+/// As [`tile_avx2`].
+#[allow(clippy::needless_range_loop)]
+unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
+    src: *const f32,
+    prep: Prep,
+    cin: usize,
+    w: *const f32,
+    acc_out: &mut [[f32; LANES * NV]; NJ],
+) {
+    let mut acc = [[[0.0f32; LANES]; V]; NJ];
+    let mut wp = w;
+    for ci in 0..cin {
+        let base = src.add(ci * S * prep.plane);
+        for ky in 0..K {
+            for kx in 0..K {
+                let p = base.add((kx % S) * prep.plane + ky * prep.wq + kx / S);
+                let mut v = [[0.0f32; LANES]; V];
+                for (i, vi) in v.iter_mut().enumerate() {
+                    for (l, e) in vi.iter_mut().enumerate() {
+                        *e = *p.add(i * LANES + l);
+                    }
+                }
+                for (j, aj) in acc.iter_mut().enumerate() {
+                    let wv = *wp.add(j);
+                    for i in 0..V {
+                        for l in 0..LANES {
+                            aj[i][l] += wv * v[i][l];
+                        }
+                    }
+                }
+                wp = wp.add(NJ);
+            }
+        }
+    }
+    for j in 0..NJ {
+        for i in 0..V {
+            acc_out[j][i * LANES..(i + 1) * LANES].copy_from_slice(&acc[j][i]);
+        }
+    }
+}
+
+type TileFn = unsafe fn(*const f32, Prep, usize, *const f32, &mut [[f32; LANES * NV]; NJ]);
+
+fn tile_fn(kernel: usize, stride: usize, vectors: usize) -> TileFn {
+    macro_rules! pick {
+        ($f:ident) => {
+            match (kernel, stride, vectors) {
+                (1, 1, 1) => $f::<1, 1, 1> as TileFn,
+                (1, 1, 2) => $f::<1, 1, 2>,
+                (1, 1, _) => $f::<1, 1, 3>,
+                (1, 2, 1) => $f::<1, 2, 1>,
+                (1, 2, 2) => $f::<1, 2, 2>,
+                (1, 2, _) => $f::<1, 2, 3>,
+                (3, 1, 1) => $f::<3, 1, 1>,
+                (3, 1, 2) => $f::<3, 1, 2>,
+                (3, 1, _) => $f::<3, 1, 3>,
+                (3, 2, 1) => $f::<3, 2, 1>,
+                (3, 2, 2) => $f::<3, 2, 2>,
+                _ => $f::<3, 2, 3>,
+            }
+        };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        return pick!(tile_avx2);
+    }
+    pick!(tile_portable)
+}
+
+/// `out = relu?(conv(x) + bias + residual?)` for a batch of `n` images (cin, h, w), NCHW.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    packed: &PackedConv,
+    x: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    residual: Option<&[f32]>,
+    relu: bool,
+    out: &mut [f32],
+) -> Result<()> {
+    let shape = packed.shape;
+    let (ho, wo) = shape.out_hw(h, w)?;
+    let (cin, cout) = (shape.cin, shape.cout);
+    if x.len() != n * cin * h * w {
+        bail!(
+            "conv input has {} values, expected {n}×{cin}×{h}×{w}",
+            x.len()
+        );
+    }
+    let out_len = n * cout * ho * wo;
+    if out.len() != out_len || residual.is_some_and(|r| r.len() != out_len) {
+        bail!("conv output/residual size does not match {n}×{cout}×{ho}×{wo}");
+    }
+    let prep = Prep::new(&shape, ho, wo);
+    let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    buf.resize(n * prep.image, 0.0);
+    for (img, dst) in buf.chunks_mut(prep.image).enumerate() {
+        prepare(
+            &shape,
+            &x[img * cin * h * w..][..cin * h * w],
+            h,
+            w,
+            prep,
+            dst,
+        );
+    }
+
+    let vectors = wo.div_ceil(LANES);
+    let tiles: Vec<(usize, TileFn)> = (0..vectors)
+        .step_by(NV)
+        .map(|v0| {
+            (
+                v0,
+                tile_fn(shape.kernel, shape.stride, (vectors - v0).min(NV)),
+            )
+        })
+        .collect();
+    let blocks = cout.div_ceil(NJ);
+    let taps = shape.taps();
+    let dst = SyncPtr(out.as_mut_ptr());
+    let src = &buf;
+    (0..n * ho).into_par_iter().for_each(|row| {
+        let (img, y) = (row / ho, row % ho);
+        let mut acc = [[0.0f32; LANES * NV]; NJ];
+        // SAFETY: the prepared image has (ho−1)·s + k rows and wq ≥ 8·vectors + (k−1)/s columns
+        // per phase, which covers every load of every tile of this row.
+        let row_src = unsafe {
+            src.as_ptr()
+                .add(img * prep.image + y * shape.stride * prep.wq)
+        };
+        for cb in 0..blocks {
+            let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
+            for &(v0, tile) in &tiles {
+                let x0 = v0 * LANES;
+                unsafe { tile(row_src.add(x0), prep, cin, wts, &mut acc) };
+                let nx = (wo - x0).min(NV * LANES);
+                for (j, a) in acc.iter().enumerate() {
+                    let co = cb * NJ + j;
+                    if co >= cout {
+                        break;
+                    }
+                    let at = ((img * cout + co) * ho + y) * wo + x0;
+                    let b = packed.bias[co];
+                    // SAFETY: (img, co, y, x0..x0+nx) is this task's own part of `out`.
+                    let o = unsafe { std::slice::from_raw_parts_mut(dst.get().add(at), nx) };
+                    match residual {
+                        Some(r) => {
+                            for ((o, &a), &r) in o.iter_mut().zip(&a[..nx]).zip(&r[at..at + nx]) {
+                                let v = a + b + r;
+                                *o = if relu { v.max(0.0) } else { v };
+                            }
+                        }
+                        None => {
+                            for (o, &a) in o.iter_mut().zip(&a[..nx]) {
+                                let v = a + b;
+                                *o = if relu { v.max(0.0) } else { v };
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    });
+    SCRATCH.with(|s| *s.borrow_mut() = buf);
+    Ok(())
+}
+
+/// `col[(ci·k + ky)·k + kx][y·wo + x] = x[ci][y·s + ky − p][x·s + kx − p]` (zero outside).
+fn im2col(shape: &ConvShape, x: &[f32], h: usize, w: usize, ho: usize, wo: usize, col: &mut [f32]) {
+    let (k, s, p) = (shape.kernel, shape.stride, shape.pad);
+    let pixels = ho * wo;
+    col.par_chunks_mut(pixels)
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let (ci, ky, kx) = (row / (k * k), row / k % k, row % k);
+            let plane = &x[ci * h * w..(ci + 1) * h * w];
+            for y in 0..ho {
+                let d = &mut dst[y * wo..(y + 1) * wo];
+                match (y * s + ky).checked_sub(p).filter(|&iy| iy < h) {
+                    None => d.fill(0.0),
+                    Some(iy) => {
+                        for (xx, e) in d.iter_mut().enumerate() {
+                            *e = match (xx * s + kx).checked_sub(p).filter(|&ix| ix < w) {
+                                Some(ix) => plane[iy * w + ix],
+                                None => 0.0,
+                            };
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// The inverse scatter of [`im2col`]: `gx[ci][iy][ix] += col[…]`.
+fn col2im(
+    shape: &ConvShape,
+    col: &[f32],
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    gx: &mut [f32],
+) {
+    let (k, s, p) = (shape.kernel, shape.stride, shape.pad);
+    let pixels = ho * wo;
+    gx.par_chunks_mut(h * w)
+        .enumerate()
+        .for_each(|(ci, plane)| {
+            plane.fill(0.0);
+            for ky in 0..k {
+                for kx in 0..k {
+                    let src = &col[((ci * k + ky) * k + kx) * pixels..][..pixels];
+                    for y in 0..ho {
+                        let Some(iy) = (y * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
+                            continue;
+                        };
+                        for xx in 0..wo {
+                            if let Some(ix) = (xx * s + kx).checked_sub(p).filter(|&ix| ix < w) {
+                                plane[iy * w + ix] += src[y * wo + xx];
+                            }
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)`, each given by (row stride, column stride).
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_strides: (usize, usize),
+    accumulate: bool,
+    lhs: &[f32],
+    lhs_strides: (usize, usize),
+    rhs: &[f32],
+    rhs_strides: (usize, usize),
+) {
+    let last = |(rs, cs): (usize, usize), r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
+    assert!(m > 0 && n > 0 && k > 0);
+    assert!(last(dst_strides, m, n) < dst.len());
+    assert!(last(lhs_strides, m, k) < lhs.len());
+    assert!(last(rhs_strides, k, n) < rhs.len());
+    // SAFETY: the asserts above keep every element gemm touches inside the slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            dst_strides.1 as isize,
+            dst_strides.0 as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_strides.1 as isize,
+            lhs_strides.0 as isize,
+            rhs.as_ptr(),
+            rhs_strides.1 as isize,
+            rhs_strides.0 as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(0),
+        )
+    }
+}
+
+/// dL/dW = Σ_images dY (cout × P) · im2col(X)ᵀ (P × cin·k²).
+pub fn grad_weight(
+    shape: &ConvShape,
+    x: &[f32],
+    dy: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+) -> Result<Vec<f32>> {
+    let (ho, wo) = shape.out_hw(h, w)?;
+    let (pixels, kdim) = (ho * wo, shape.cin * shape.taps());
+    let mut gw = vec![0.0; shape.cout * kdim];
+    let mut col = vec![0.0; kdim * pixels];
+    for img in 0..n {
+        im2col(
+            shape,
+            &x[img * shape.cin * h * w..][..shape.cin * h * w],
+            h,
+            w,
+            ho,
+            wo,
+            &mut col,
+        );
+        let dyi = &dy[img * shape.cout * pixels..][..shape.cout * pixels];
+        matmul(
+            shape.cout,
+            kdim,
+            pixels,
+            &mut gw,
+            (kdim, 1),
+            img > 0,
+            dyi,
+            (pixels, 1),
+            &col,
+            (1, pixels),
+        );
+    }
+    Ok(gw)
+}
+
+/// dL/dX = col2im(Wᵀ (cin·k² × cout) · dY (cout × P)) for each image.
+pub fn grad_input(
+    shape: &ConvShape,
+    weight: &[f32],
+    dy: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+) -> Result<Vec<f32>> {
+    let (ho, wo) = shape.out_hw(h, w)?;
+    let (pixels, kdim) = (ho * wo, shape.cin * shape.taps());
+    let mut gx = vec![0.0; n * shape.cin * h * w];
+    let mut col = vec![0.0; kdim * pixels];
+    for img in 0..n {
+        let dyi = &dy[img * shape.cout * pixels..][..shape.cout * pixels];
+        matmul(
+            kdim,
+            pixels,
+            shape.cout,
+            &mut col,
+            (pixels, 1),
+            false,
+            weight,
+            (1, kdim),
+            dyi,
+            (pixels, 1),
+        );
+        col2im(
+            shape,
+            &col,
+            h,
+            w,
+            ho,
+            wo,
+            &mut gx[img * shape.cin * h * w..][..shape.cin * h * w],
+        );
+    }
+    Ok(gx)
+}
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        bail!("{what}: expected f32 storage, got {:?}", s.dtype());
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => bail!("{what}: tensor is not contiguous"),
+    }
+}
+
+fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
+    match l.shape().dims() {
+        &[n, c, h, w] => Ok((n, c, h, w)),
+        d => bail!("{what}: expected a 4-d tensor, got shape {d:?}"),
+    }
+}
+
+/// The trainable convolution: forward on our kernel, backward on [`grad_input`] and
+/// [`grad_weight`].
+struct ConvOp {
+    stride: usize,
+    pad: usize,
+}
+
+impl ConvOp {
+    fn shape(&self, w: &Layout) -> Result<ConvShape> {
+        let (cout, cin, kh, kw) = dims4(w, "conv weight")?;
+        if kh != kw {
+            bail!("conv weight: kernel {kh}×{kw} is not square");
+        }
+        Ok(ConvShape {
+            cin,
+            cout,
+            kernel: kh,
+            stride: self.stride,
+            pad: self.pad,
+        })
+    }
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        "osis-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let shape = self.shape(l2)?;
+        let (n, c, h, w) = dims4(l1, "conv input")?;
+        if c != shape.cin {
+            bail!(
+                "conv input has {c} channels, the weight expects {}",
+                shape.cin
+            );
+        }
+        let packed = PackedConv::new(shape, f32_slice(s2, l2, "conv weight")?, None);
+        let (ho, wo) = shape.out_hw(h, w)?;
+        let mut out = vec![0.0; n * shape.cout * ho * wo];
+        forward(
+            &packed,
+            f32_slice(s1, l1, "conv input")?,
+            n,
+            h,
+            w,
+            None,
+            false,
+            &mut out,
+        )?;
+        Ok((CpuStorage::F32(out), Shape::from((n, shape.cout, ho, wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (_, _, h, wd) = x.dims4()?;
+        let gx = dy.apply_op2_no_bwd(
+            w,
+            &GradInputOp {
+                stride: self.stride,
+                pad: self.pad,
+                h,
+                w: wd,
+            },
+        )?;
+        let gw = x.apply_op2_no_bwd(
+            &dy,
+            &GradWeightOp {
+                stride: self.stride,
+                pad: self.pad,
+                w_shape: w.dims4()?,
+            },
+        )?;
+        Ok((Some(gx), Some(gw)))
+    }
+}
+
+struct GradInputOp {
+    stride: usize,
+    pad: usize,
+    h: usize,
+    w: usize,
+}
+
+impl CustomOp2 for GradInputOp {
+    fn name(&self) -> &'static str {
+        "osis-conv2d-grad-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let shape = ConvOp {
+            stride: self.stride,
+            pad: self.pad,
+        }
+        .shape(l2)?;
+        let (n, ..) = dims4(l1, "conv output gradient")?;
+        let dy = f32_slice(s1, l1, "conv output gradient")?;
+        let gx = grad_input(
+            &shape,
+            f32_slice(s2, l2, "conv weight")?,
+            dy,
+            n,
+            self.h,
+            self.w,
+        )?;
+        Ok((
+            CpuStorage::F32(gx),
+            Shape::from((n, shape.cin, self.h, self.w)),
+        ))
+    }
+}
+
+struct GradWeightOp {
+    stride: usize,
+    pad: usize,
+    w_shape: (usize, usize, usize, usize),
+}
+
+impl CustomOp2 for GradWeightOp {
+    fn name(&self) -> &'static str {
+        "osis-conv2d-grad-weight"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (cout, cin, k, _) = self.w_shape;
+        let shape = ConvShape {
+            cin,
+            cout,
+            kernel: k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let (n, _, h, w) = dims4(l1, "conv input")?;
+        let gw = grad_weight(
+            &shape,
+            f32_slice(s1, l1, "conv input")?,
+            f32_slice(s2, l2, "conv output gradient")?,
+            n,
+            h,
+            w,
+        )?;
+        Ok((CpuStorage::F32(gw), Shape::from(self.w_shape)))
+    }
+}
+
+fn ours(x: &Tensor, shape: &ConvShape) -> bool {
+    shape.supported() && x.dtype() == DType::F32 && x.device().is_cpu()
+}
+
+/// `x` (N, Cin, H, W) ⋆ `w` (Cout, Cin, k, k), differentiable. Runs on this module's kernels where
+/// they cover the shape, dtype and device, on candle's conv otherwise.
+pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
+    let (cout, cin, kh, kw) = w.dims4()?;
+    let shape = ConvShape {
+        cin,
+        cout,
+        kernel: kh,
+        stride,
+        pad,
+    };
+    if kh == kw && w.dtype() == DType::F32 && ours(x, &shape) {
+        x.contiguous()?
+            .apply_op2(&w.contiguous()?, ConvOp { stride, pad })
+    } else {
+        x.conv2d(w, pad, stride, 1, 1)
+    }
+}
+
+/// An inference convolution with its bias (batch-norm folded in), an optional residual add and
+/// an optional ReLU fused into one pass; no gradient.
+#[derive(Clone, Debug)]
+pub struct FusedConv {
+    packed: Arc<PackedConv>,
+}
+
+impl FusedConv {
+    /// `None` when the kernels do not cover this shape or dtype (the caller keeps candle's conv).
+    pub fn new(shape: ConvShape, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Self>> {
+        if !shape.supported() || weight.dtype() != DType::F32 || !weight.device().is_cpu() {
+            return Ok(None);
+        }
+        let w = weight.flatten_all()?.to_vec1::<f32>()?;
+        let b = bias
+            .map(|b| b.flatten_all()?.to_vec1::<f32>())
+            .transpose()?;
+        Ok(Some(Self {
+            packed: Arc::new(PackedConv::new(shape, &w, b.as_deref())),
+        }))
+    }
+
+    pub fn shape(&self) -> ConvShape {
+        self.packed.shape
+    }
+
+    /// `relu?(conv(x) + bias + residual?)`. Falls back to nothing: `x` must be f32 on the CPU.
+    pub fn apply(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
+        let x = x.contiguous()?;
+        match residual {
+            None => x.apply_op1_no_bwd(&Fused { conv: self, relu }),
+            Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &Fused { conv: self, relu }),
+        }
+    }
+}
+
+struct Fused<'a> {
+    conv: &'a FusedConv,
+    relu: bool,
+}
+
+impl Fused<'_> {
+    fn run(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        residual: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let shape = self.conv.packed.shape;
+        let (n, c, h, w) = dims4(l1, "conv input")?;
+        if c != shape.cin {
+            bail!(
+                "conv input has {c} channels, the layer expects {}",
+                shape.cin
+            );
+        }
+        let (ho, wo) = shape.out_hw(h, w)?;
+        let out_shape = Shape::from((n, shape.cout, ho, wo));
+        let r = match residual {
+            Some((s, l)) => {
+                if l.shape() != &out_shape {
+                    bail!(
+                        "residual has shape {:?}, the conv output {:?}",
+                        l.shape(),
+                        out_shape
+                    );
+                }
+                Some(f32_slice(s, l, "residual")?)
+            }
+            None => None,
+        };
+        let mut out = vec![0.0; out_shape.elem_count()];
+        forward(
+            &self.conv.packed,
+            f32_slice(s1, l1, "conv input")?,
+            n,
+            h,
+            w,
+            r,
+            self.relu,
+            &mut out,
+        )?;
+        Ok((CpuStorage::F32(out), out_shape))
+    }
+}
+
+impl CustomOp1 for Fused<'_> {
+    fn name(&self) -> &'static str {
+        "osis-fused-conv2d"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(s, l, None)
+    }
+}
+
+impl CustomOp2 for Fused<'_> {
+    fn name(&self) -> &'static str {
+        "osis-fused-conv2d-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.run(s1, l1, Some((s2, l2)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn rand(shape: &[usize], seed: u64) -> Tensor {
+        let mut rng = crate::rng::SplitMix64::new(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    /// max |a − b| / max |b|.
+    fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let m = b
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        d / m.max(1e-12)
+    }
+
+    const CASES: &[(usize, usize, usize, usize, usize, usize, usize)] = &[
+        // (n, cin, cout, h, w, k, s)
+        (1, 3, 5, 9, 13, 3, 1),
+        (2, 7, 4, 16, 16, 3, 2),
+        (1, 6, 9, 15, 11, 3, 2),
+        (2, 5, 8, 10, 21, 1, 1),
+        (1, 4, 6, 12, 17, 1, 2),
+        (1, 24, 32, 20, 20, 3, 1),
+        (1, 16, 21, 7, 40, 3, 1),
+    ];
+
+    #[test]
+    fn forward_matches_candle_with_bias_residual_relu() {
+        for (i, &(n, cin, cout, h, w, k, s)) in CASES.iter().enumerate() {
+            let x = rand(&[n, cin, h, w], i as u64);
+            let wt = rand(&[cout, cin, k, k], 100 + i as u64);
+            let b = rand(&[cout], 200 + i as u64);
+            let p = k / 2;
+            let reference = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            let plain = conv2d(&x, &wt, s, p).unwrap();
+            assert!(rel_err(&plain, &reference) < 1e-5, "case {i}");
+
+            let res = rand(reference.dims(), 300 + i as u64);
+            let want = (reference
+                .broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap())
+                .unwrap()
+                + &res)
+                .unwrap()
+                .relu()
+                .unwrap();
+            let shape = ConvShape {
+                cin,
+                cout,
+                kernel: k,
+                stride: s,
+                pad: p,
+            };
+            let fused = FusedConv::new(shape, &wt, Some(&b)).unwrap().unwrap();
+            let got = fused.apply(&x, Some(&res), true).unwrap();
+            assert!(rel_err(&got, &want) < 1e-5, "case {i} fused");
+        }
+    }
+
+    #[test]
+    fn gradients_match_candle() {
+        for (i, &(n, cin, cout, h, w, k, s)) in CASES.iter().enumerate() {
+            // candle's own conv backward fails on stride 2 with mixed parity: skip those there.
+            if s == 2 && h % 2 != w % 2 {
+                continue;
+            }
+            let x = Var::from_tensor(&rand(&[n, cin, h, w], 10 + i as u64)).unwrap();
+            let wt = Var::from_tensor(&rand(&[cout, cin, k, k], 110 + i as u64)).unwrap();
+            let p = k / 2;
+            let y_ref = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            let g = rand(y_ref.dims(), 210 + i as u64);
+            let loss_ref = (y_ref * &g).unwrap().sum_all().unwrap();
+            let grads_ref = loss_ref.backward().unwrap();
+            let loss = (conv2d(&x, &wt, s, p).unwrap() * &g)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            for (v, what) in [(&x, "input"), (&wt, "weight")] {
+                let e = rel_err(grads.get(v).unwrap(), grads_ref.get(v).unwrap());
+                assert!(e < 1e-5, "case {i}: {what} gradient off by {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn unsupported_shapes_fall_back_to_candle() {
+        let x = rand(&[1, 2, 9, 9], 1);
+        let wt = rand(&[3, 2, 5, 5], 2);
+        let got = conv2d(&x, &wt, 1, 2).unwrap();
+        let want = x.conv2d(&wt, 2, 1, 1, 1).unwrap();
+        assert!(rel_err(&got, &want) < 1e-6);
+        let shape = ConvShape {
+            cin: 2,
+            cout: 3,
+            kernel: 5,
+            stride: 1,
+            pad: 2,
+        };
+        assert!(FusedConv::new(shape, &wt, None).unwrap().is_none());
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let wt = rand(&[3, 2, 3, 3], 2);
+        let shape = ConvShape {
+            cin: 2,
+            cout: 3,
+            kernel: 3,
+            stride: 1,
+            pad: 1,
+        };
+        let fused = FusedConv::new(shape, &wt, None).unwrap().unwrap();
+        let err = fused
+            .apply(&rand(&[1, 4, 8, 8], 1), None, false)
+            .unwrap_err();
+        assert!(err.to_string().contains("4 channels"), "{err}");
+        let err = fused
+            .apply(
+                &rand(&[1, 2, 8, 8], 1),
+                Some(&rand(&[1, 3, 4, 4], 3)),
+                false,
+            )
+            .unwrap_err();
+        assert!(err.to_string().contains("residual"), "{err}");
+    }
+}
