@@ -151,6 +151,13 @@ typedef struct {
    * Unknown clusters with fewer points are not reported as instances (≥ 0).
    */
   int32_t min_unknown_points;
+  /**
+   * Threads of the engine's own for `osis_segment` (≥ 1). Negative or 0: the process-wide
+   * pool (one thread per core, or `RAYON_NUM_THREADS`), shared by every engine without a
+   * pool of its own, so that engines segmenting in parallel do not oversubscribe the cores.
+   * Added in 0.2; a struct from 0.1, without it, is still accepted.
+   */
+  int32_t threads;
 } osis_options;
 
 /**

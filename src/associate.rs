@@ -22,13 +22,31 @@ pub enum Assignment {
 
 /// Eq. (1): ŷ = −‖φ − μ‖² / (2σ²) − (F/2)·log σ².
 pub fn association_score(phi: &[f32], proto: &Prototype) -> f32 {
-    let d2: f32 = phi
-        .iter()
-        .zip(&proto.mu)
-        .map(|(a, b)| (a - b) * (a - b))
-        .sum();
-    let f = phi.len() as f32;
-    -d2 * 0.5 * (-proto.log_var).exp() - 0.5 * f * proto.log_var
+    Scorer::new(proto, phi.len()).score(phi, &proto.mu)
+}
+
+/// Eq. (1) with the prototype's constants worked out once.
+#[derive(Clone, Copy)]
+struct Scorer {
+    /// 1 / (2σ²)
+    half_inv_var: f32,
+    /// −(F/2)·log σ²
+    offset: f32,
+}
+
+impl Scorer {
+    fn new(proto: &Prototype, f: usize) -> Self {
+        Self {
+            half_inv_var: 0.5 * (-proto.log_var).exp(),
+            offset: -0.5 * f as f32 * proto.log_var,
+        }
+    }
+
+    #[inline]
+    fn score(&self, phi: &[f32], mu: &[f32]) -> f32 {
+        let d2: f32 = phi.iter().zip(mu).map(|(a, b)| (a - b) * (a - b)).sum();
+        -d2 * self.half_inv_var + self.offset
+    }
 }
 
 /// One point's result: its assignment and the softmax probability of U among its candidates.
@@ -44,7 +62,126 @@ pub struct ThingSet<'a> {
     pub prototypes: &'a [Prototype],
 }
 
-/// Associate every point (with embedding `embeddings[i*F..(i+1)*F]`) to a prototype or U.
+/// Side of the cells over which the k nearest anchors are looked up (m).
+const CELL: f32 = 2.0;
+
+/// For every cell of a grid over the points, the anchors that can be among the k nearest of a
+/// point in it: those within d_k + 2r of the cell centre, where d_k is the centre's k-th nearest
+/// anchor distance and r the cell's half-diagonal (a point is within r of the centre, so its
+/// own k-th distance is at most d_k + r, and any of its k nearest within d_k + 2r of the centre).
+struct Candidates {
+    origin: [f32; 2],
+    cols: usize,
+    rows: usize,
+    /// CSR: cell c's anchors are `items[start[c]..start[c + 1]]`.
+    start: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl Candidates {
+    fn new(points: &[[f32; 3]], centers: &[[f32; 2]], k: usize) -> Self {
+        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        for p in points {
+            for a in 0..2 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let count = |a: usize| (((hi[a] - lo[a]) / CELL).floor() as usize + 1).min(4096);
+        let (cols, rows) = (count(0), count(1));
+        let tree = ImmutableKdTree::<f32, 2>::new_from_slice(centers)
+            .expect("fewer than 2^32 anchors build a tree");
+        let kk = NonZero::new(k).expect("k >= 1");
+        let r = CELL * std::f32::consts::FRAC_1_SQRT_2;
+        let lists: Vec<Vec<u32>> = (0..cols * rows)
+            .into_par_iter()
+            .map(|c| {
+                let q = [
+                    lo[0] + ((c % cols) as f32 + 0.5) * CELL,
+                    lo[1] + ((c / cols) as f32 + 0.5) * CELL,
+                ];
+                let nearest = tree
+                    .query(&q)
+                    .nearest_n::<SquaredEuclidean<f32>>(kk)
+                    .execute();
+                let dk = nearest.last().map_or(0.0, |n| n.distance.sqrt());
+                // A hair more than the bound, against rounding; the exact choice is per point.
+                let reach = (dk + 2.0 * r) * (1.0 + 1e-5) + 1e-4;
+                let mut v: Vec<u32> = tree
+                    .query(&q)
+                    .within::<SquaredEuclidean<f32>>(reach * reach)
+                    .unsorted()
+                    .without_distances()
+                    .execute()
+                    .iter()
+                    .map(|h| h.item)
+                    .collect();
+                v.sort_unstable();
+                v
+            })
+            .collect();
+        let mut start = Vec::with_capacity(lists.len() + 1);
+        let mut items = Vec::with_capacity(lists.iter().map(Vec::len).sum());
+        for l in &lists {
+            start.push(items.len() as u32);
+            items.extend_from_slice(l);
+        }
+        start.push(items.len() as u32);
+        Self {
+            origin: lo,
+            cols,
+            rows,
+            start,
+            items,
+        }
+    }
+
+    /// The k anchors nearest to `p` (by distance, then index), in ascending index order.
+    fn k_nearest(
+        &self,
+        p: &[f32; 3],
+        centers: &[[f32; 2]],
+        k: usize,
+        near: &mut Vec<(f32, u32)>,
+        out: &mut Vec<u32>,
+    ) {
+        near.clear();
+        near.extend(self.of(p).iter().map(|&t| {
+            let q = centers[t as usize];
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2), t)
+        }));
+        out.clear();
+        let k = k.min(near.len());
+        if k > 0 {
+            near.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            out.extend(near[..k].iter().map(|n| n.1));
+            // Ascending prototype order makes ties resolve the same way every run.
+            out.sort_unstable();
+        }
+    }
+
+    fn of(&self, p: &[f32; 3]) -> &[u32] {
+        let cell =
+            |a: usize, n: usize| (((p[a] - self.origin[a]) / CELL).max(0.0) as usize).min(n - 1);
+        let c = cell(1, self.rows) * self.cols + cell(0, self.cols);
+        &self.items[self.start[c] as usize..self.start[c + 1] as usize]
+    }
+}
+
+/// Per-thread buffers of [`associate`].
+#[derive(Default)]
+struct Work {
+    /// (squared distance, anchor) of the candidates.
+    near: Vec<(f32, u32)>,
+    /// The k nearest, in ascending anchor order.
+    chosen: Vec<u32>,
+    scores: Vec<f32>,
+}
+
+/// Associate every point (with embedding `embeddings[i*F..(i+1)*F]`) to a prototype or U,
+/// into `out` (one per point). A point competes against its k nearest thing anchors (ties to
+/// the lower index), every stuff prototype and U.
+#[allow(clippy::too_many_arguments)]
 pub fn associate(
     points: &[[f32; 3]],
     embeddings: &[f32],
@@ -53,59 +190,67 @@ pub fn associate(
     stuff: &[Prototype],
     unknown_score: f32,
     k_nearest: usize,
-) -> Vec<Association> {
+    out: &mut Vec<Association>,
+) {
     assert_eq!(embeddings.len(), points.len() * dim);
     assert_eq!(things.centers.len(), things.prototypes.len());
     let n_things = things.prototypes.len();
-    // With no more prototypes than k, every point sees all of them: no tree needed.
-    let tree = if n_things > k_nearest {
-        ImmutableKdTree::<f32, 2>::new_from_slice(things.centers).ok()
-    } else {
-        None
-    };
-    let k = NonZero::new(k_nearest.max(1)).expect("k >= 1");
-    points
-        .par_iter()
-        .zip(embeddings.par_chunks(dim))
-        .map_init(Vec::new, |candidates: &mut Vec<u32>, (p, phi)| {
-            candidates.clear();
-            match &tree {
-                Some(t) => {
-                    let hits = t
-                        .query(&[p[0], p[1]])
-                        .nearest_n::<SquaredEuclidean<f32>>(k)
-                        .execute();
-                    candidates.extend(hits.iter().map(|h| h.item));
-                    // Ascending prototype order makes ties resolve the same way every run.
-                    candidates.sort_unstable();
+    let k = k_nearest.max(1);
+    // With no more prototypes than k, every point sees all of them: no search needed.
+    let candidates =
+        (n_things > k && !points.is_empty()).then(|| Candidates::new(points, things.centers, k));
+    let thing_scorers: Vec<Scorer> = things
+        .prototypes
+        .iter()
+        .map(|p| Scorer::new(p, dim))
+        .collect();
+    let stuff_scorers: Vec<Scorer> = stuff.iter().map(|p| Scorer::new(p, dim)).collect();
+    let all: Vec<u32> = (0..n_things as u32).collect();
+    out.clear();
+    out.par_extend(points.par_iter().zip(embeddings.par_chunks(dim)).map_init(
+        Work::default,
+        |work, (p, phi)| {
+            let chosen: &[u32] = match &candidates {
+                Some(c) => {
+                    c.k_nearest(p, things.centers, k, &mut work.near, &mut work.chosen);
+                    &work.chosen
                 }
-                None => candidates.extend(0..n_things as u32),
-            }
+                None => &all,
+            };
+            work.scores.clear();
             let mut best = (Assignment::Unknown, unknown_score);
-            let mut scores = Vec::with_capacity(candidates.len() + stuff.len());
-            for &t in candidates.iter() {
-                let s = association_score(phi, &things.prototypes[t as usize]);
-                scores.push(s);
+            for &t in chosen {
+                let s = thing_scorers[t as usize].score(phi, &things.prototypes[t as usize].mu);
+                work.scores.push(s);
                 if s > best.1 {
                     best = (Assignment::Thing(t), s);
                 }
             }
-            for (i, proto) in stuff.iter().enumerate() {
-                let s = association_score(phi, proto);
-                scores.push(s);
+            for (i, (sc, proto)) in stuff_scorers.iter().zip(stuff).enumerate() {
+                let s = sc.score(phi, &proto.mu);
+                work.scores.push(s);
                 if s > best.1 {
                     best = (Assignment::Stuff(i as u32), s);
                 }
             }
-            let max = scores.iter().copied().fold(unknown_score, f32::max);
-            let denom: f32 =
-                (unknown_score - max).exp() + scores.iter().map(|s| (s - max).exp()).sum::<f32>();
+            // Softmax of U among the scores; terms below e^−30 of the largest change nothing
+            // a float can hold.
+            let max = work.scores.iter().copied().fold(unknown_score, f32::max);
+            let term = |s: f32| {
+                if s - max < -30.0 {
+                    0.0
+                } else {
+                    (s - max).exp()
+                }
+            };
+            let u = term(unknown_score);
+            let denom = u + work.scores.iter().map(|&s| term(s)).sum::<f32>();
             Association {
                 assignment: best.0,
-                unknown_prob: (unknown_score - max).exp() / denom,
+                unknown_prob: u / denom,
             }
-        })
-        .collect()
+        },
+    ));
 }
 
 #[cfg(test)]
@@ -133,14 +278,60 @@ mod tests {
         };
         let pts = [[0.0, 0.0, 0.0]];
         // a (stuff) wins over b (thing) and over U = −1.
-        let r = associate(&pts, &phi, 2, &things, std::slice::from_ref(&a), -1.0, 4);
+        let mut r = Vec::new();
+        associate(
+            &pts,
+            &phi,
+            2,
+            &things,
+            std::slice::from_ref(&a),
+            -1.0,
+            4,
+            &mut r,
+        );
         assert_eq!(r[0].assignment, Assignment::Stuff(0));
         let e = |s: f32| s.exp();
         let want = e(-1.0) / (e(-1.0) + e(-0.5) + e(-1.0 - 2f32.ln()));
         assert!((r[0].unknown_prob - want).abs() < 1e-6);
         // With U above both, the point is unknown.
-        let r = associate(&pts, &phi, 2, &things, std::slice::from_ref(&a), -0.1, 4);
+        let mut r = Vec::new();
+        associate(
+            &pts,
+            &phi,
+            2,
+            &things,
+            std::slice::from_ref(&a),
+            -0.1,
+            4,
+            &mut r,
+        );
         assert_eq!(r[0].assignment, Assignment::Unknown);
+    }
+
+    #[test]
+    fn cell_candidates_give_the_exact_k_nearest() {
+        let mut rng = crate::rng::SplitMix64::new(9);
+        let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+        let centers: Vec<[f32; 2]> = (0..60).map(|_| [v(-30.0, 30.0), v(-30.0, 30.0)]).collect();
+        let points: Vec<[f32; 3]> = (0..2000)
+            .map(|_| [v(-40.0, 40.0), v(-40.0, 40.0), 0.0])
+            .collect();
+        for k in [1, 4, 7] {
+            let c = Candidates::new(&points, &centers, k);
+            let (mut near, mut got) = (Vec::new(), Vec::new());
+            for p in &points {
+                c.k_nearest(p, &centers, k, &mut near, &mut got);
+                let mut all: Vec<(f32, u32)> = centers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2), i as u32))
+                    .collect();
+                all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let mut want: Vec<u32> = all[..k].iter().map(|a| a.1).collect();
+                want.sort_unstable();
+                assert_eq!(got, want, "k {k} at {p:?}");
+            }
+        }
     }
 
     #[test]
@@ -160,9 +351,11 @@ mod tests {
             prototypes: &protos,
         };
         let pts = [[9.0, 0.0, 0.0]];
-        let r = associate(&pts, &[0.0], 1, &things, &[], -100.0, 2);
+        let mut r = Vec::new();
+        associate(&pts, &[0.0], 1, &things, &[], -100.0, 2, &mut r);
         assert_eq!(r[0].assignment, Assignment::Thing(1));
-        let r = associate(&pts, &[0.0], 1, &things, &[], -100.0, 10);
+        let mut r = Vec::new();
+        associate(&pts, &[0.0], 1, &things, &[], -100.0, 10, &mut r);
         assert_eq!(r[0].assignment, Assignment::Thing(9));
     }
 }

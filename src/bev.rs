@@ -15,24 +15,40 @@ pub fn input_len(cfg: &ModelConfig) -> usize {
     cfg.input_channels() * cfg.grid_h() * cfg.grid_w()
 }
 
-/// Voxelize one sweep's points (already in the newest sensor frame) into `out`, a Z×H×W block.
-pub fn splat_sweep(cfg: &ModelConfig, points: impl Iterator<Item = [f32; 3]>, out: &mut [f32]) {
+/// Splat one sweep's points (already in the newest sensor frame) into `out`, a Z×H×W block,
+/// writing only grid rows `rows` (so that tasks on disjoint row bands can share the block).
+///
+/// # Safety
+/// `out` must point to a Z×H×W block that no other task writes in rows `rows`.
+unsafe fn splat_band(
+    cfg: &ModelConfig,
+    points: impl Iterator<Item = [f32; 3]>,
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
     let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
-    debug_assert_eq!(out.len(), z * h * w);
     let (v, vz) = (cfg.voxel_size, cfg.z_step());
     for p in points {
         if !cfg.roi.contains(p) {
             continue;
         }
-        let xs = axis_weights(grid_coord(p[0], cfg.roi.x[0], v), w);
         let ys = axis_weights(grid_coord(p[1], cfg.roi.y[0], v), h);
+        if !ys.iter().any(|&(yi, wy)| wy != 0.0 && rows.contains(&yi)) {
+            continue;
+        }
+        let xs = axis_weights(grid_coord(p[0], cfg.roi.x[0], v), w);
         let zs = axis_weights(grid_coord(p[2], cfg.roi.z[0], vz), z);
-        for (zi, wz) in zs {
-            for (yi, wy) in ys {
+        for (yi, wy) in ys {
+            if !rows.contains(&yi) {
+                continue;
+            }
+            for (zi, wz) in zs {
                 let row = (zi * h + yi) * w;
                 let wzy = wz * wy;
                 for (xi, wx) in xs {
-                    out[row + xi] += wzy * wx;
+                    // SAFETY: zi < z, yi < h, xi < w (axis_weights clamps indices), and row
+                    // yi is in this task's band.
+                    unsafe { *out.add(row + xi) += wzy * wx };
                 }
             }
         }
@@ -41,25 +57,49 @@ pub fn splat_sweep(cfg: &ModelConfig, points: impl Iterator<Item = [f32; 3]>, ou
 
 /// Fill `out` (length [`input_len`]) with the BEV input of up to T sweeps, each given with its
 /// transform into the newest sensor frame, newest first. Missing sweeps leave zero channels.
+/// Work is split by sweep and by bands of grid rows.
 pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f32]) {
+    const BANDS: usize = 2;
     let block = cfg.z_bins * cfg.grid_h() * cfg.grid_w();
     assert_eq!(
         out.len(),
         block * cfg.sweeps,
         "BEV buffer has the wrong size"
     );
-    out.par_chunks_mut(block)
-        .enumerate()
-        .for_each(|(t, chunk)| {
-            chunk.fill(0.0);
-            if let Some((points, to_newest)) = sweeps.get(t) {
-                if *to_newest == Pose::IDENTITY {
-                    splat_sweep(cfg, points.iter().copied(), chunk);
-                } else {
-                    splat_sweep(cfg, points.iter().map(|p| to_newest.apply(*p)), chunk);
-                }
+    out.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
+    let h = cfg.grid_h();
+    let band = h.div_ceil(BANDS);
+    #[derive(Clone, Copy)]
+    struct Block(*mut f32);
+    // SAFETY: tasks write disjoint (sweep, row band) parts of the buffer.
+    unsafe impl Send for Block {}
+    unsafe impl Sync for Block {}
+    impl Block {
+        fn at(self, offset: usize) -> *mut f32 {
+            // SAFETY: offsets are sweep blocks inside `out`.
+            unsafe { self.0.add(offset) }
+        }
+    }
+    let base = Block(out.as_mut_ptr());
+    let tasks = sweeps.len().min(cfg.sweeps) * BANDS;
+    (0..tasks).into_par_iter().for_each(|task| {
+        let (t, b) = (task / BANDS, task % BANDS);
+        let (points, to_newest) = sweeps[t];
+        let rows = b * band..((b + 1) * band).min(h);
+        let dst = base.at(t * block);
+        // SAFETY: block t, rows of band b only.
+        unsafe {
+            if to_newest == Pose::IDENTITY {
+                splat_band(cfg, points.iter().copied(), dst, rows);
+            } else {
+                let m = to_newest.m.map(|r| r.map(|v| v as f32));
+                let apply = |p: &[f32; 3]| {
+                    [0, 1, 2].map(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3])
+                };
+                splat_band(cfg, points.iter().map(apply), dst, rows);
             }
-        });
+        }
+    });
 }
 
 #[cfg(test)]
@@ -117,6 +157,62 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn banded_parallel_splat_matches_a_plain_loop_with_a_moved_sweep() {
+        let cfg = ModelConfig::tiny();
+        let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
+        let mut rng = crate::rng::SplitMix64::new(3);
+        let mut cloud = |n: usize| -> Vec<[f32; 3]> {
+            (0..n)
+                .map(|_| {
+                    [
+                        rng.range(-17.0, 17.0),
+                        rng.range(-17.0, 17.0),
+                        rng.range(-3.0, 2.0),
+                    ]
+                    .map(|v| v as f32)
+                })
+                .collect()
+        };
+        let (a, b) = (cloud(3000), cloud(3000));
+        let (s, c) = 0.3f64.sin_cos();
+        let moved = Pose::from_row_major(&[
+            c, -s, 0.0, 1.5, s, c, 0.0, -0.7, 0.0, 0.0, 1.0, 0.1, 0.0, 0.0, 0.0, 1.0,
+        ])
+        .unwrap();
+        let mut got = vec![0.0; input_len(&cfg)];
+        voxelize(&cfg, &[(&a[..], Pose::IDENTITY), (&b[..], moved)], &mut got);
+        let mut want = vec![0.0f32; input_len(&cfg)];
+        for (t, (pts, pose)) in [(&a, Pose::IDENTITY), (&b, moved)].into_iter().enumerate() {
+            for p in pts
+                .iter()
+                .map(|p| pose.apply(*p))
+                .filter(|p| cfg.roi.contains(*p))
+            {
+                let xs = axis_weights(grid_coord(p[0], cfg.roi.x[0], cfg.voxel_size), w);
+                let ys = axis_weights(grid_coord(p[1], cfg.roi.y[0], cfg.voxel_size), h);
+                let zs = axis_weights(grid_coord(p[2], cfg.roi.z[0], cfg.z_step()), z);
+                for (zi, wz) in zs {
+                    for (yi, wy) in ys {
+                        for (xi, wx) in xs {
+                            want[((t * z + zi) * h + yi) * w + xi] += wz * wy * wx;
+                        }
+                    }
+                }
+            }
+        }
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(g, w)| (g - w).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-4, "largest difference {worst}");
+        assert!(
+            want.iter().sum::<f32>() > 1000.0,
+            "most points land in the grid"
+        );
     }
 
     #[test]

@@ -5,9 +5,19 @@
 //! and a border point reachable from several clusters joins the lowest-numbered one — exactly
 //! what scikit-learn's DBSCAN outputs on the same data.
 //!
-//! Neighbour search uses kiddo on the (dim)-dimensional features, in parallel with rayon.
+//! Neighbour search: the points are sorted into a grid of eps-sized cells over three of their
+//! coordinates (those with the widest spread: for eq. (2)'s features usually the metric ones),
+//! so that every neighbour of a point lies in the 3 × 3 × 3 cells around its own, and those cells' points sit in nine
+//! contiguous runs of the sorted copy. The full-dimension distance then decides. Work runs per
+//! cell on rayon: core flags (each count stops at `min_points`), core–core unions on a lock-free
+//! union-find, border points. A [`Dbscan`] keeps its buffers from call to call.
+//!
+//! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
+//! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
+//! faster on the same data: see the performance notes in the README.)
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU32, Ordering::Relaxed};
+
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -24,6 +34,341 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 
 /// DBSCAN of `features` (`n × dim`, row-major). Returns one label per point: 0, 1, … or −1.
 pub fn dbscan(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Result<Vec<i32>> {
+    let mut d = Dbscan::default();
+    d.run(features, dim, eps, min_points)?;
+    Ok(std::mem::take(&mut d.labels))
+}
+
+/// DBSCAN with its working memory kept between calls (one per [`crate::Session`]).
+#[derive(Debug, Default)]
+pub struct Dbscan {
+    /// (cell, original index) of every point, sorted.
+    order: Vec<([i64; 3], u32)>,
+    /// The features in sorted order.
+    sorted: Vec<f32>,
+    /// Non-empty cells: (cell, first sorted position); one extra entry closes the last one.
+    cells: Vec<([i64; 3], u32)>,
+    /// Per cell: where its neighbours are.
+    runs: Vec<Runs>,
+    core: Vec<AtomicBool>,
+    parent: Vec<AtomicU32>,
+    /// Per sorted position: the cluster label.
+    sorted_labels: Vec<AtomicI32>,
+    /// Per point, in the caller's order.
+    labels: Vec<i32>,
+}
+
+impl Dbscan {
+    /// Cluster `features` (`n × dim`); the labels, in the input order, are valid until the next
+    /// call.
+    pub fn run(
+        &mut self,
+        features: &[f32],
+        dim: usize,
+        eps: f32,
+        min_points: usize,
+    ) -> Result<&[i32]> {
+        check(features, dim, eps, min_points)?;
+        let n = features.len() / dim;
+        self.labels.clear();
+        if n == 0 {
+            return Ok(&self.labels);
+        }
+        self.sort(features, dim, eps);
+        self.find_runs();
+        self.mark_cores(dim, eps * eps, min_points);
+        self.union_cores(dim, eps * eps);
+        self.number_clusters();
+        self.attach_borders(dim, eps * eps);
+        self.labels.resize(n, NOISE);
+        for (pos, &(_, i)) in self.order.iter().enumerate() {
+            self.labels[i as usize] = self.sorted_labels[pos].load(Relaxed);
+        }
+        Ok(&self.labels)
+    }
+
+    /// Bucket the points into cells of side eps over their first min(dim, 3) coordinates.
+    fn sort(&mut self, features: &[f32], dim: usize, eps: f32) {
+        // A hair wider than eps, in f64: two points within eps never land two cells apart,
+        // whatever the rounding of their coordinates.
+        let side = eps as f64 * (1.0 + 1e-6);
+        let axes = grid_axes(features, dim);
+        self.order.clear();
+        self.order
+            .par_extend(features.par_chunks_exact(dim).enumerate().map(|(i, p)| {
+                let mut c = [0i64; 3];
+                for (ck, &k) in c.iter_mut().zip(&axes) {
+                    *ck = (p[k] as f64 / side).floor() as i64;
+                }
+                (c, i as u32)
+            }));
+        self.order.par_sort_unstable();
+        self.sorted.clear();
+        self.sorted.par_extend(
+            self.order
+                .par_iter()
+                .flat_map_iter(|&(_, i)| features[i as usize * dim..][..dim].iter().copied()),
+        );
+        self.cells.clear();
+        for (pos, &(c, _)) in self.order.iter().enumerate() {
+            if self.cells.last().is_none_or(|&(last, _)| last != c) {
+                self.cells.push((c, pos as u32));
+            }
+        }
+        self.cells.push(([i64::MAX; 3], self.order.len() as u32));
+        let n = self.order.len();
+        resize_with(&mut self.core, n, || AtomicBool::new(false));
+        resize_with(&mut self.parent, n, || AtomicU32::new(0));
+        resize_with(&mut self.sorted_labels, n, || AtomicI32::new(NOISE));
+    }
+
+    /// For every cell, the (at most nine) runs of sorted positions that hold every point of the
+    /// 27 cells around it. Cells with the same first two coordinates are contiguous in sorted
+    /// order, and each of the nine offsets maps the sorted cells to increasing keys, so one
+    /// forward sweep per offset finds all bounds (after one binary search per chunk).
+    fn find_runs(&mut self) {
+        const CHUNK: usize = 512;
+        let cells = &self.cells[..self.cells.len() - 1];
+        let bounds = &self.cells;
+        self.runs.clear();
+        self.runs
+            .par_extend(cells.par_chunks(CHUNK).flat_map_iter(|chunk| {
+                let mut out = vec![Runs::default(); chunk.len()];
+                // The point's own column first: core counting usually stops inside it.
+                for (dx, dy) in [
+                    (0, 0),
+                    (-1, -1),
+                    (-1, 0),
+                    (-1, 1),
+                    (0, -1),
+                    (0, 1),
+                    (1, -1),
+                    (1, 0),
+                    (1, 1),
+                ] {
+                    {
+                        let key = |c: &[i64; 3], dz: i64| {
+                            [
+                                c[0].saturating_add(dx),
+                                c[1].saturating_add(dy),
+                                c[2].saturating_add(dz),
+                            ]
+                        };
+                        let lo0 = key(&chunk[0].0, -1);
+                        let mut a = cells.partition_point(|&(k, _)| k < lo0);
+                        let mut b = a;
+                        for (o, &(c, _)) in out.iter_mut().zip(chunk) {
+                            let (lo, hi) = (key(&c, -1), key(&c, 1));
+                            while a < cells.len() && cells[a].0 < lo {
+                                a += 1;
+                            }
+                            b = b.max(a);
+                            while b < cells.len() && cells[b].0 <= hi {
+                                b += 1;
+                            }
+                            if a < b {
+                                o.runs[o.len as usize] = (bounds[a].1, bounds[b].1);
+                                o.len += 1;
+                            }
+                        }
+                    }
+                }
+                out
+            }));
+    }
+
+    /// Sorted positions of cell `ci`'s points, and its neighbour runs.
+    fn cell(&self, ci: usize) -> (std::ops::Range<usize>, &[(u32, u32)]) {
+        let r = &self.runs[ci];
+        (
+            self.cells[ci].1 as usize..self.cells[ci + 1].1 as usize,
+            &r.runs[..r.len as usize],
+        )
+    }
+
+    fn point(&self, dim: usize, pos: usize) -> &[f32] {
+        &self.sorted[pos * dim..(pos + 1) * dim]
+    }
+
+    fn mark_cores(&self, dim: usize, eps2: f32, min_points: usize) {
+        (0..self.runs.len()).into_par_iter().for_each(|ci| {
+            let (points, runs) = self.cell(ci);
+            for i in points {
+                let p = self.point(dim, i);
+                let mut count = 0;
+                'search: for &(lo, hi) in runs {
+                    for j in lo as usize..hi as usize {
+                        if sq_dist(p, self.point(dim, j)) <= eps2 {
+                            count += 1;
+                            if count >= min_points {
+                                break 'search;
+                            }
+                        }
+                    }
+                }
+                self.core[i].store(count >= min_points, Relaxed);
+                self.parent[i].store(i as u32, Relaxed);
+            }
+        });
+    }
+
+    fn find(&self, mut i: u32) -> u32 {
+        loop {
+            let p = self.parent[i as usize].load(Relaxed);
+            if p == i {
+                return i;
+            }
+            let gp = self.parent[p as usize].load(Relaxed);
+            if gp != p {
+                // Path halving; losing the race only skips a shortcut.
+                let _ = self.parent[i as usize].compare_exchange_weak(p, gp, Relaxed, Relaxed);
+            }
+            i = p;
+        }
+    }
+
+    /// Link the components of `a` and `b` (the larger root under the smaller).
+    fn union(&self, a: u32, b: u32) {
+        loop {
+            let (ra, rb) = (self.find(a), self.find(b));
+            if ra == rb {
+                return;
+            }
+            let (hi, lo) = (ra.max(rb), ra.min(rb));
+            if self.parent[hi as usize]
+                .compare_exchange(hi, lo, Relaxed, Relaxed)
+                .is_ok()
+            {
+                return;
+            }
+        }
+    }
+
+    fn union_cores(&self, dim: usize, eps2: f32) {
+        (0..self.runs.len()).into_par_iter().for_each(|ci| {
+            let (points, runs) = self.cell(ci);
+            for i in points.filter(|&i| self.core[i].load(Relaxed)) {
+                let p = self.point(dim, i);
+                // A root seen for i: neighbours already under it need no distance. (It may
+                // stop being a root as other threads link; then the test only fails to skip.)
+                let mut root = self.find(i as u32);
+                for &(lo, hi) in runs {
+                    for j in (lo as usize).max(i + 1)..hi as usize {
+                        if !self.core[j].load(Relaxed) || self.parent[j].load(Relaxed) == root {
+                            continue;
+                        }
+                        if self.find(j as u32) == root {
+                            // Hang j straight under the root (an ancestor of j is always a
+                            // valid parent), so the next look at it is one load.
+                            self.parent[j].store(root, Relaxed);
+                        } else if sq_dist(p, self.point(dim, j)) <= eps2 {
+                            self.union(i as u32, j as u32);
+                            root = self.find(i as u32);
+                        }
+                    }
+                }
+            }
+        });
+    }
+
+    /// Label the core points: components numbered by their lowest original index.
+    fn number_clusters(&self) {
+        let n = self.order.len();
+        // first[root] = the lowest original index among the component's cores.
+        let first: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(u32::MAX)).collect();
+        (0..n).into_par_iter().for_each(|pos| {
+            self.sorted_labels[pos].store(NOISE, Relaxed);
+            if self.core[pos].load(Relaxed) {
+                let r = self.find(pos as u32) as usize;
+                first[r].fetch_min(self.order[pos].1, Relaxed);
+            }
+        });
+        let mut roots: Vec<(u32, u32)> = (0..n)
+            .filter_map(|r| {
+                let f = first[r].load(Relaxed);
+                (f != u32::MAX).then_some((f, r as u32))
+            })
+            .collect();
+        roots.sort_unstable();
+        // Reuse `first` as root → label.
+        for (label, &(_, r)) in roots.iter().enumerate() {
+            first[r as usize].store(label as u32, Relaxed);
+        }
+        (0..n).into_par_iter().for_each(|pos| {
+            if self.core[pos].load(Relaxed) {
+                let r = self.find(pos as u32) as usize;
+                self.sorted_labels[pos].store(first[r].load(Relaxed) as i32, Relaxed);
+            }
+        });
+    }
+
+    /// A border point joins the lowest-numbered cluster among its core neighbours.
+    fn attach_borders(&self, dim: usize, eps2: f32) {
+        (0..self.runs.len()).into_par_iter().for_each(|ci| {
+            let (points, runs) = self.cell(ci);
+            for i in points.filter(|&i| !self.core[i].load(Relaxed)) {
+                let p = self.point(dim, i);
+                let mut best = i32::MAX;
+                for &(lo, hi) in runs {
+                    for j in lo as usize..hi as usize {
+                        if self.core[j].load(Relaxed) {
+                            let l = self.sorted_labels[j].load(Relaxed);
+                            if l < best && sq_dist(p, self.point(dim, j)) <= eps2 {
+                                best = l;
+                            }
+                        }
+                    }
+                }
+                if best != i32::MAX {
+                    self.sorted_labels[i].store(best, Relaxed);
+                }
+            }
+        });
+    }
+}
+
+/// The (up to) three coordinates with the widest spread: the grid over them separates the most
+/// points (the metric axes for a trained model's features; embedding axes where they spread
+/// more, as with random weights).
+fn grid_axes(features: &[f32], dim: usize) -> Vec<usize> {
+    if dim <= 3 {
+        return (0..dim).collect();
+    }
+    let zero = || (0usize, vec![0f64; dim], vec![0f64; dim]);
+    let (n, sum, sq) = features
+        .par_chunks_exact(dim)
+        .fold(zero, |(n, mut s, mut q), p| {
+            for k in 0..dim {
+                s[k] += p[k] as f64;
+                q[k] += p[k] as f64 * p[k] as f64;
+            }
+            (n + 1, s, q)
+        })
+        .reduce(zero, |(n, s, q), (m, t, r)| {
+            let add = |a: Vec<f64>, b: Vec<f64>| a.iter().zip(&b).map(|(x, y)| x + y).collect();
+            (n + m, add(s, t), add(q, r))
+        });
+    let var = |k: usize| sq[k] / n as f64 - (sum[k] / n as f64).powi(2);
+    let mut axes: Vec<usize> = (0..dim).collect();
+    axes.sort_by(|&a, &b| var(b).total_cmp(&var(a)).then(a.cmp(&b)));
+    axes.truncate(3);
+    axes
+}
+
+/// Up to nine runs `[start, end)` of sorted positions.
+#[derive(Clone, Copy, Debug, Default)]
+struct Runs {
+    len: u8,
+    runs: [(u32, u32); 9],
+}
+
+fn resize_with<T>(v: &mut Vec<T>, n: usize, f: impl FnMut() -> T) {
+    v.truncate(n);
+    let more = n - v.len();
+    v.extend(std::iter::repeat_with(f).take(more));
+}
+
+fn check(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Result<()> {
     if dim == 0 || dim > MAX_DIM {
         return Err(Error::InvalidArgument(format!(
             "feature dimension {dim} is outside 1..={MAX_DIM}"
@@ -53,113 +398,10 @@ pub fn dbscan(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Resu
             features[i]
         )));
     }
-    if features.len() / dim > u32::MAX as usize {
-        return Err(Error::InvalidArgument("more than 2^32 − 1 points".into()));
+    if features.len() / dim >= u32::MAX as usize {
+        return Err(Error::InvalidArgument("more than 2^32 − 2 points".into()));
     }
-    let neighbours = neighbourhoods(features, dim, eps);
-    Ok(label(&neighbours, min_points))
-}
-
-/// For every point, the indices of the points within eps (itself included).
-fn neighbourhoods(features: &[f32], dim: usize, eps: f32) -> Vec<Vec<u32>> {
-    macro_rules! dispatch {
-        ($($k:literal)*) => {
-            match dim {
-                $($k => neighbourhoods_k::<$k>(features, eps),)*
-                _ => unreachable!("dimension checked by the caller"),
-            }
-        };
-    }
-    dispatch!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29 30 31 32)
-}
-
-fn neighbourhoods_k<const K: usize>(features: &[f32], eps: f32) -> Vec<Vec<u32>> {
-    let points: Vec<[f32; K]> = features
-        .chunks_exact(K)
-        .map(|c| c.try_into().expect("chunk of K"))
-        .collect();
-    if points.is_empty() {
-        return Vec::new();
-    }
-    let eps2 = eps * eps;
-    let tree = ImmutableKdTree::<f32, K>::new_from_slice(&points)
-        .expect("a point count that fits u32 builds a tree");
-    // The tree's own distance may round differently: ask for a little more, then decide
-    // membership with one exact rule, so the result does not depend on the tree's arithmetic.
-    let search = eps2 * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-    points
-        .par_iter()
-        .map(|p| {
-            let mut out = Vec::new();
-            tree.query(p)
-                .within::<SquaredEuclidean<f32>>(search)
-                .unsorted()
-                .without_distances()
-                .visit(|hit| {
-                    let j = hit.item;
-                    if sq_dist(p, &points[j as usize]) <= eps2 {
-                        out.push(j);
-                    }
-                });
-            out.sort_unstable();
-            out
-        })
-        .collect()
-}
-
-/// Labels from neighbourhoods, scikit-learn's numbering.
-fn label(neighbours: &[Vec<u32>], min_points: usize) -> Vec<i32> {
-    let n = neighbours.len();
-    let core: Vec<bool> = neighbours.iter().map(|nb| nb.len() >= min_points).collect();
-    // Union-find over core–core edges.
-    let mut parent: Vec<u32> = (0..n as u32).collect();
-    fn find(parent: &mut [u32], mut i: u32) -> u32 {
-        while parent[i as usize] != i {
-            let up = parent[parent[i as usize] as usize];
-            parent[i as usize] = up;
-            i = up;
-        }
-        i
-    }
-    for i in 0..n {
-        if !core[i] {
-            continue;
-        }
-        for &j in &neighbours[i] {
-            if (j as usize) > i && core[j as usize] {
-                let (a, b) = (find(&mut parent, i as u32), find(&mut parent, j));
-                if a != b {
-                    parent[a.max(b) as usize] = a.min(b);
-                }
-            }
-        }
-    }
-    // Number the components by their lowest-index core point.
-    let mut labels = vec![NOISE; n];
-    let mut root_label = vec![NOISE; n];
-    let mut next = 0;
-    for i in 0..n {
-        if core[i] {
-            let r = find(&mut parent, i as u32) as usize;
-            if root_label[r] == NOISE {
-                root_label[r] = next;
-                next += 1;
-            }
-            labels[i] = root_label[r];
-        }
-    }
-    // A border point joins the lowest-numbered cluster among its core neighbours.
-    for i in 0..n {
-        if !core[i] {
-            labels[i] = neighbours[i]
-                .iter()
-                .filter(|&&j| core[j as usize])
-                .map(|&j| labels[j as usize])
-                .min()
-                .unwrap_or(NOISE);
-        }
-    }
-    labels
+    Ok(())
 }
 
 #[cfg(test)]
@@ -209,11 +451,15 @@ mod tests {
     #[test]
     fn matches_the_quadratic_reference_on_random_data() {
         let mut seed = 42;
+        let mut reused = Dbscan::default();
+        reused.run(&[5.0; 90], 3, 0.5, 2).unwrap();
         for (dim, n, eps, minp) in [
             (2, 400, 0.06, 4),
             (3, 600, 0.1, 5),
             (11, 300, 0.5, 3),
             (1, 200, 0.01, 2),
+            (3, 3000, 0.03, 5),
+            (5, 1500, 0.08, 4),
         ] {
             // Blobs plus uniform noise, so that core, border and noise points all occur.
             let mut f = Vec::with_capacity(n * dim);
@@ -231,6 +477,12 @@ mod tests {
             let got = dbscan(&f, dim, eps, minp).unwrap();
             let want = reference(&f, dim, eps, minp);
             assert_eq!(got, want, "dim {dim}");
+            // A reused workspace (last used on other data) gives the same labels.
+            assert_eq!(
+                reused.run(&f, dim, eps, minp).unwrap(),
+                &want[..],
+                "dim {dim}, reused"
+            );
             assert!(
                 got.contains(&NOISE) && got.iter().any(|&l| l > 0),
                 "dim {dim}: degenerate case"

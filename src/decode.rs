@@ -164,15 +164,15 @@ pub fn nms(anchors: Vec<Anchor>, iou_threshold: f32) -> Vec<Anchor> {
     kept
 }
 
-/// Turn a (C, h, w) map into (h, w, C) so that one pixel's channels are contiguous.
-pub fn to_hwc(chw: &[f32], c: usize, hw: usize) -> Vec<f32> {
-    let mut out = vec![0.0; chw.len()];
+/// Turn a (C, h, w) map into (h, w, C) in `out`, so that one pixel's channels are contiguous.
+pub fn to_hwc(chw: &[f32], c: usize, hw: usize, out: &mut Vec<f32>) {
+    debug_assert_eq!(chw.len(), c * hw);
+    out.resize(chw.len(), 0.0);
     out.par_chunks_mut(c).enumerate().for_each(|(pix, dst)| {
         for (ch, d) in dst.iter_mut().enumerate() {
             *d = chw[ch * hw + pix];
         }
     });
-    out
 }
 
 /// Bilinear sample of an (h, w, C) map at metric BEV position `xy`, into `out` (length C).
@@ -215,14 +215,20 @@ pub fn thing_prototypes(
         .collect()
 }
 
-/// Each point's embedding φ (N × F, row-major): Φ_point, as (h, w, Z·F) with channel `z·F + f`,
-/// sampled trilinearly at the point's (x, y, z).
-pub fn point_embeddings(cfg: &ModelConfig, point_hwc: &[f32], points: &[[f32; 3]]) -> Vec<f32> {
+/// Each point's embedding φ (N × F, row-major) into `out`: Φ_point, as (h, w, Z·F) with
+/// channel `z·F + f`, sampled trilinearly at the point's (x, y, z).
+pub fn point_embeddings(
+    cfg: &ModelConfig,
+    point_hwc: &[f32],
+    points: &[[f32; 3]],
+    out: &mut Vec<f32>,
+) {
     let (h, w) = cfg.feature_hw();
     let (f, z) = (cfg.embedding_dim, cfg.z_bins);
     let c = f * z;
     let cell = cfg.feature_cell();
-    let mut out = vec![0.0; points.len() * f];
+    out.clear();
+    out.resize(points.len() * f, 0.0);
     out.par_chunks_mut(f)
         .zip(points.par_iter())
         .for_each(|(dst, p)| {
@@ -244,7 +250,6 @@ pub fn point_embeddings(cfg: &ModelConfig, point_hwc: &[f32], points: &[[f32; 3]
                 }
             }
         });
-    out
 }
 
 #[cfg(test)]
@@ -344,7 +349,8 @@ mod tests {
             cfg.roi.y[0] + (v + 0.5) * cell,
             cfg.roi.z[0] + (wz + 0.5) * cfg.z_step(),
         ];
-        let e = point_embeddings(&cfg, &hwc, &[p]);
+        let mut e = Vec::new();
+        point_embeddings(&cfg, &hwc, &[p], &mut e);
         for (k, got) in e.iter().enumerate() {
             let want = u + 10.0 * v + 100.0 * wz + 1000.0 * k as f32;
             assert!((got - want).abs() < 1e-2, "{got} vs {want}");

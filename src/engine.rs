@@ -10,7 +10,7 @@ use candle_core::{Device, Tensor};
 
 use crate::associate::{associate, Assignment, Association, ThingSet};
 use crate::bev;
-use crate::cluster::{dbscan, NOISE};
+use crate::cluster::{Dbscan, NOISE};
 use crate::config::{InferenceConfig, ModelConfig};
 use crate::decode::{self, Anchor, Prototype};
 use crate::error::{Error, Result};
@@ -50,6 +50,14 @@ impl Model {
         &self.config
     }
 
+    /// The convolutions one forward pass runs (shape and input size), in order.
+    pub fn conv_calls(&self) -> Result<Vec<crate::network::conv::ConvCall>> {
+        let zeros = vec![0.0; bev::input_len(&self.config)];
+        let (out, calls) = crate::network::conv::record(|| self.forward(&zeros));
+        out?;
+        Ok(calls)
+    }
+
     /// The weights file's metadata (format version, config, training record, ...).
     pub fn metadata(&self) -> &std::collections::HashMap<String, String> {
         &self.metadata
@@ -65,9 +73,19 @@ impl Model {
         }
     }
 
-    /// Run the network on a BEV input of shape (T·Z, H, W).
-    fn forward(&self, input: &[f32]) -> Result<RawOutputs> {
+    /// Run the network on a BEV input of shape (T·Z, H, W) (see [`crate::bev`]).
+    pub fn forward(&self, input: &[f32]) -> Result<NetworkOutputs> {
         let c = &self.config;
+        if input.len() != bev::input_len(c) {
+            return Err(Error::InvalidArgument(format!(
+                "network input has {} values, this model takes {} × {} × {} = {}",
+                input.len(),
+                c.input_channels(),
+                c.grid_h(),
+                c.grid_w(),
+                bev::input_len(c)
+            )));
+        }
         let x = Tensor::from_slice(
             input,
             (1, c.input_channels(), c.grid_h(), c.grid_w()),
@@ -75,7 +93,7 @@ impl Model {
         )?;
         let out = self.network.forward_t(&x, false)?;
         let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        Ok(RawOutputs {
+        Ok(NetworkOutputs {
             detection: flat(&out.detection)?,
             point: flat(&out.embedding.point)?,
             thing: flat(&out.embedding.thing)?,
@@ -85,12 +103,36 @@ impl Model {
     }
 }
 
-struct RawOutputs {
-    detection: Vec<f32>,
-    point: Vec<f32>,
-    thing: Vec<f32>,
-    stuff: Vec<f32>,
-    unknown: f32,
+/// The network's outputs for one input, flattened row-major.
+#[derive(Clone, Debug)]
+pub struct NetworkOutputs {
+    /// (7·things, h, w): α, dx, dy, log w, log l, sin 2θ, cos 2θ per thing class.
+    pub detection: Vec<f32>,
+    /// (F·Z, h, w): the point branch, channel `z·F + f`.
+    pub point: Vec<f32>,
+    /// (F + 1, h, w): thing prototypes μ then log σ².
+    pub thing: Vec<f32>,
+    /// (S, F + 1): stuff prototypes.
+    pub stuff: Vec<f32>,
+    /// The learned unknown score U.
+    pub unknown: f32,
+}
+
+/// What `segment` computes per point, kept so that a steady stream allocates no large buffer.
+#[derive(Debug, Default)]
+struct Frame {
+    /// Newest-sweep points inside the region, and their index in the pushed sweep.
+    pts: Vec<[f32; 3]>,
+    idx: Vec<u32>,
+    /// The thing and point branches as (h, w, C).
+    thing_hwc: Vec<f32>,
+    point_hwc: Vec<f32>,
+    /// φ of every point (N × F).
+    emb: Vec<f32>,
+    assoc: Vec<Association>,
+    /// Indices (into `pts`) of the unknown points and their eq. (2) features.
+    unknown: Vec<usize>,
+    features: Vec<f32>,
 }
 
 /// One sensor stream: its last T sweeps and its inference parameters. Use from one thread at a
@@ -104,6 +146,13 @@ pub struct Session {
     input: Vec<f32>,
     /// Return each point's embedding φ with the segmentation (evaluation, ablations).
     keep_embeddings: bool,
+    /// DBSCAN's working memory, reused from frame to frame.
+    dbscan: Dbscan,
+    /// The per-point buffers of `segment`, reused from frame to frame.
+    frame: Frame,
+    /// A pool of this session's own, or None: the process-wide rayon pool, shared by every
+    /// session that has none (so parallel sessions never oversubscribe the cores).
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl Session {
@@ -114,6 +163,9 @@ impl Session {
             history: History::new(model.config.sweeps),
             input: Vec::new(),
             keep_embeddings: false,
+            dbscan: Dbscan::default(),
+            frame: Frame::default(),
+            pool: None,
             inference,
             model,
         }
@@ -137,6 +189,34 @@ impl Session {
     /// Also return every point's embedding φ in [`Segmentation::embeddings`].
     pub fn set_keep_embeddings(&mut self, on: bool) {
         self.keep_embeddings = on;
+    }
+
+    /// Run `segment` on `threads` threads of this session's own (0: the process-wide pool,
+    /// whose size is the number of cores, or `RAYON_NUM_THREADS`). Unchanged on error.
+    pub fn set_threads(&mut self, threads: usize) -> Result<()> {
+        self.pool = match threads {
+            0 => None,
+            n => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .thread_name(|i| format!("osis-{i}"))
+                    .build()
+                    .map_err(|e| Error::Internal(format!("cannot start {n} threads: {e}")))?,
+            )),
+        };
+        Ok(())
+    }
+
+    /// The BEV input of the last `segment` (T·Z × H × W; empty before the first).
+    pub fn input(&self) -> &[f32] {
+        &self.input
+    }
+
+    /// Threads `segment` runs on.
+    pub fn threads(&self) -> usize {
+        self.pool
+            .as_ref()
+            .map_or_else(rayon::current_num_threads, |p| p.current_num_threads())
     }
 
     /// Forget all sweeps (e.g. after a jump in time).
@@ -165,6 +245,13 @@ impl Session {
 
     /// Segment the newest sweep using the whole history.
     pub fn segment(&mut self) -> Result<Segmentation> {
+        match self.pool.clone() {
+            Some(pool) => pool.install(|| self.segment_here()),
+            None => self.segment_here(),
+        }
+    }
+
+    fn segment_here(&mut self) -> Result<Segmentation> {
         let t_start = Instant::now();
         let model = Arc::clone(&self.model);
         let cfg = &model.config;
@@ -191,8 +278,8 @@ impl Session {
         let candidates = decode::anchors(cfg, &raw.detection, inf.score_threshold, inf.max_anchors);
         let num_anchors = candidates.len();
         let anchors = decode::nms(candidates, inf.nms_iou_threshold);
-        let thing_hwc = decode::to_hwc(&raw.thing, f + 1, h * w);
-        let thing_protos = decode::thing_prototypes(cfg, &thing_hwc, &anchors);
+        decode::to_hwc(&raw.thing, f + 1, h * w, &mut self.frame.thing_hwc);
+        let thing_protos = decode::thing_prototypes(cfg, &self.frame.thing_hwc, &anchors);
         let stuff_protos: Vec<Prototype> = raw
             .stuff
             .chunks_exact(f + 1)
@@ -202,15 +289,17 @@ impl Session {
             })
             .collect();
         // Points of the newest sweep inside the region: the ones that get a label.
-        let (pts, idx): (Vec<[f32; 3]>, Vec<u32>) = newest
-            .points
-            .iter()
-            .zip(&newest.input_index)
-            .filter(|(p, _)| cfg.roi.contains(**p))
-            .map(|(p, i)| (*p, *i))
-            .unzip();
-        let point_hwc = decode::to_hwc(&raw.point, f * cfg.z_bins, h * w);
-        let emb = decode::point_embeddings(cfg, &point_hwc, &pts);
+        let fr = &mut self.frame;
+        fr.pts.clear();
+        fr.idx.clear();
+        for (p, i) in newest.points.iter().zip(&newest.input_index) {
+            if cfg.roi.contains(*p) {
+                fr.pts.push(*p);
+                fr.idx.push(*i);
+            }
+        }
+        decode::to_hwc(&raw.point, f * cfg.z_bins, h * w, &mut fr.point_hwc);
+        decode::point_embeddings(cfg, &fr.point_hwc, &fr.pts, &mut fr.emb);
         let t_dec = Instant::now();
 
         // 4. Closed-set association.
@@ -219,45 +308,50 @@ impl Session {
             centers: &centers,
             prototypes: &thing_protos,
         };
-        let assoc = associate(
-            &pts,
-            &emb,
+        associate(
+            &fr.pts,
+            &fr.emb,
             f,
             &things,
             &stuff_protos,
             raw.unknown,
             inf.k_nearest,
+            &mut fr.assoc,
         );
         let t_assoc = Instant::now();
 
         // 5. Open-set: DBSCAN of the unknown points over eq. (2), then the result.
-        let unknown: Vec<usize> = (0..pts.len())
-            .filter(|&i| assoc[i].assignment == Assignment::Unknown)
-            .collect();
+        fr.unknown.clear();
+        fr.unknown
+            .extend((0..fr.pts.len()).filter(|&i| fr.assoc[i].assignment == Assignment::Unknown));
         let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
-        let mut features = Vec::with_capacity(unknown.len() * (3 + f));
-        for &i in &unknown {
-            features.extend(pts[i].iter().map(|v| v * sb));
-            features.extend(emb[i * f..(i + 1) * f].iter().map(|v| v * se));
+        fr.features.clear();
+        for &i in &fr.unknown {
+            fr.features.extend(fr.pts[i].iter().map(|v| v * sb));
+            fr.features
+                .extend(fr.emb[i * f..(i + 1) * f].iter().map(|v| v * se));
         }
-        let labels = dbscan(&features, 3 + f, inf.dbscan_eps, inf.dbscan_min_points)?;
+        let labels = self
+            .dbscan
+            .run(&fr.features, 3 + f, inf.dbscan_eps, inf.dbscan_min_points)?;
         let seg = assemble(
             cfg,
             newest.num_input,
-            &pts,
-            &idx,
+            &fr.pts,
+            &fr.idx,
             &anchors,
-            &assoc,
-            &unknown,
-            &labels,
+            &fr.assoc,
+            &fr.unknown,
+            labels,
             inf.min_unknown_points,
         );
         let t_end = Instant::now();
 
         let embeddings = self.keep_embeddings.then(|| {
             let mut all = vec![0.0; newest.num_input * f];
-            for (k, &i) in idx.iter().enumerate() {
-                all[i as usize * f..(i as usize + 1) * f].copy_from_slice(&emb[k * f..(k + 1) * f]);
+            for (k, &i) in fr.idx.iter().enumerate() {
+                all[i as usize * f..(i as usize + 1) * f]
+                    .copy_from_slice(&fr.emb[k * f..(k + 1) * f]);
             }
             all
         });

@@ -6,9 +6,8 @@
 /// weights `(1 − f, f)`. Indices outside `0..n` get weight 0 (index clamped, so always valid).
 #[inline]
 pub fn axis_weights(u: f32, n: usize) -> [(usize, f32); 2] {
-    let i0 = u.floor();
-    let f = u - i0;
-    let i0 = i0 as i64;
+    let i0 = floor(u);
+    let f = u - i0 as f32;
     let cell = |i: i64, w: f32| {
         if i >= 0 && (i as usize) < n {
             (i as usize, w)
@@ -17,6 +16,18 @@ pub fn axis_weights(u: f32, n: usize) -> [(usize, f32); 2] {
         }
     };
     [cell(i0, 1.0 - f), cell(i0 + 1, f)]
+}
+
+/// ⌊u⌋ without a libm call (baseline x86-64 has no rounding instruction): truncate, then step
+/// down for negative non-integers. Saturates far outside the i64 range; NaN gives 0.
+#[inline]
+pub fn floor(u: f32) -> i64 {
+    let t = u as i64;
+    if (t as f32) > u {
+        t - 1
+    } else {
+        t
+    }
 }
 
 /// Like [`axis_weights`] after clamping `u` to the centres `[0, n − 1]`: the weights always sum
@@ -49,5 +60,8 @@ mod tests {
         let [(i0, w0), (_, w1)] = axis_weights_clamped(12.0, 10);
         assert_eq!((i0, w0, w1), (9, 1.0, 0.0));
         assert!((grid_coord(0.375, 0.0, 0.25) - 1.0).abs() < 1e-6);
+        for u in [-2.5f32, -2.0, -0.25, -0.0, 0.0, 0.75, 3.0, 1e7, -1e7] {
+            assert_eq!(floor(u), u.floor() as i64, "{u}");
+        }
     }
 }

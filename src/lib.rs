@@ -56,9 +56,9 @@ pub mod engine;
 
 pub mod capi;
 
-pub use cluster::dbscan;
+pub use cluster::{dbscan, Dbscan};
 pub use config::{ClassInfo, ClassKind, InferenceConfig, ModelConfig};
-pub use engine::{Model, Session};
+pub use engine::{Model, NetworkOutputs, Session};
 pub use error::{Error, Result};
 pub use result::{Box3, Instance, Segmentation, Timings, CLASS_IGNORED, CLASS_UNKNOWN};
 pub use sweep::{Pose, PushReport};

@@ -24,6 +24,18 @@ pub struct Args {
     /// Timed iterations (after one warm-up); default 10, or 3 for the paper preset.
     #[arg(long)]
     iterations: Option<usize>,
+    /// Threads of the session's own (0: the process-wide pool, one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Time every convolution shape the network runs, ours against candle's reference conv
+    /// (a table and one JSON line per shape), instead of the pipeline.
+    #[arg(long)]
+    convs: bool,
+    /// Also write the last BEV input and the network's outputs for it to this directory
+    /// (input.f32, detection.f32, point.f32, thing.f32, stuff.f32, unknown.f32: raw
+    /// little-endian f32), for an independent implementation to compare with.
+    #[arg(long)]
+    dump: Option<PathBuf>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -86,10 +98,11 @@ impl Drive {
     }
 }
 
-fn bench_model(model: Arc<Model>, points: usize, iterations: usize) -> osis::Result<Row> {
+fn bench_model(model: Arc<Model>, args: &Args, iterations: usize) -> osis::Result<Row> {
     let cfg = model.config().clone();
-    let drive = Drive::new(points);
-    let mut session = Session::new(model);
+    let drive = Drive::new(args.points);
+    let mut session = Session::new(model.clone());
+    session.set_threads(args.threads)?;
     let mut t = 0;
     let push = |session: &mut Session, t: &mut usize| -> osis::Result<usize> {
         let (pts, pose, ts) = drive.sweep(*t);
@@ -106,6 +119,9 @@ fn bench_model(model: Arc<Model>, points: usize, iterations: usize) -> osis::Res
     for _ in 0..iterations {
         n_points = push(&mut session, &mut t)?;
         all.push(session.segment()?.timings);
+    }
+    if let Some(dir) = &args.dump {
+        dump(dir, &model, session.input())?;
     }
     let m = |f: fn(&Timings) -> f64| median(all.iter().map(f).collect());
     Ok(Row {
@@ -139,7 +155,10 @@ pub fn run(args: Args) -> osis::Result<()> {
         (None, "all") => vec!["default", "paper"],
         (None, one) => vec![one],
     };
-    let threads = rayon::current_num_threads();
+    let threads = match args.threads {
+        0 => rayon::current_num_threads(),
+        n => n,
+    };
     let mut rows = Vec::new();
     for name in names {
         let model = load(name)?;
@@ -151,7 +170,14 @@ pub fn run(args: Args) -> osis::Result<()> {
                 10
             })
             .max(1);
-        rows.push(bench_model(model, args.points, iterations)?);
+        if args.convs {
+            bench_convs(&model, iterations, args.threads)?;
+        } else {
+            rows.push(bench_model(model, &args, iterations)?);
+        }
+    }
+    if args.convs {
+        return Ok(());
     }
     println!(
         "{:<8} {:>7} {:>6} {:>5} | {:>9} {:>9} {:>9} {:>9} {:>9} | {:>9} {:>8}",
@@ -199,4 +225,144 @@ pub fn run(args: Args) -> osis::Result<()> {
         );
     }
     Ok(())
+}
+
+fn write_f32(path: &std::path::Path, v: &[f32]) -> osis::Result<()> {
+    let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(path, bytes).map_err(|source| osis::Error::Io {
+        path: path.into(),
+        source,
+    })
+}
+
+/// The BEV input and the network's outputs for it.
+fn dump(dir: &std::path::Path, model: &Model, input: &[f32]) -> osis::Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| osis::Error::Io {
+        path: dir.into(),
+        source,
+    })?;
+    let out = model.forward(input)?;
+    write_f32(&dir.join("input.f32"), input)?;
+    write_f32(&dir.join("detection.f32"), &out.detection)?;
+    write_f32(&dir.join("point.f32"), &out.point)?;
+    write_f32(&dir.join("thing.f32"), &out.thing)?;
+    write_f32(&dir.join("stuff.f32"), &out.stuff)?;
+    write_f32(&dir.join("unknown.f32"), &[out.unknown])?;
+    Ok(())
+}
+
+/// Median milliseconds of `iterations` runs of `f` after one warm-up.
+fn time_ms(iterations: usize, mut f: impl FnMut() -> osis::Result<()>) -> osis::Result<f64> {
+    f()?;
+    let mut v = Vec::with_capacity(iterations);
+    for _ in 0..iterations {
+        let t = std::time::Instant::now();
+        f()?;
+        v.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median(v))
+}
+
+/// Every distinct convolution of the network: ours (fused bias + ReLU) against candle's conv
+/// followed by the same bias and ReLU.
+fn bench_convs(model: &Model, iterations: usize, threads: usize) -> osis::Result<()> {
+    use candle_core::{Device, Tensor};
+    use osis::network::conv::FusedConv;
+    let run = || -> osis::Result<()> {
+        let mut calls = model.conv_calls()?;
+        calls.dedup();
+        let mut seen = std::collections::HashSet::new();
+        calls.retain(|c| {
+            seen.insert((
+                c.shape.cin,
+                c.shape.cout,
+                c.shape.kernel,
+                c.shape.stride,
+                c.h,
+                c.w,
+            ))
+        });
+        let preset = &model.config().name;
+        println!(
+            "{:<8} {:>5} {:>5} {:>2} {:>2} {:>11} | {:>7} | {:>9} {:>7} | {:>9} {:>7} | {:>6}",
+            "preset",
+            "cin",
+            "cout",
+            "k",
+            "s",
+            "input",
+            "GFLOP",
+            "ours ms",
+            "GFLOP/s",
+            "candle ms",
+            "GFLOP/s",
+            "ratio"
+        );
+        let mut rng = osis::rng::SplitMix64::new(7);
+        let mut rand =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect() };
+        let dev = Device::Cpu;
+        for c in calls {
+            let s = c.shape;
+            let t = |e: candle_core::Error| osis::Error::from(e);
+            let x =
+                Tensor::from_vec(rand(s.cin * c.h * c.w), (1, s.cin, c.h, c.w), &dev).map_err(t)?;
+            let w = Tensor::from_vec(
+                rand(s.cout * s.cin * s.kernel * s.kernel),
+                (s.cout, s.cin, s.kernel, s.kernel),
+                &dev,
+            )
+            .map_err(t)?;
+            let b = Tensor::from_vec(rand(s.cout), s.cout, &dev).map_err(t)?;
+            let fused = FusedConv::new(s, &w, Some(&b))
+                .map_err(t)?
+                .expect("the network's shapes are covered");
+            let ours = time_ms(iterations, || {
+                fused.apply(&x, None, true).map_err(t)?;
+                Ok(())
+            })?;
+            let b4 = b.reshape((1, s.cout, 1, 1)).map_err(t)?;
+            let reference = time_ms(iterations.min(5), || {
+                x.conv2d(&w, s.pad, s.stride, 1, 1)
+                    .and_then(|y| y.broadcast_add(&b4))
+                    .and_then(|y| y.relu())
+                    .map_err(t)?;
+                Ok(())
+            })?;
+            let (ho, wo) = s.out_hw(c.h, c.w).map_err(t)?;
+            let gflop = s.flops(ho, wo) * 1e-9;
+            println!(
+                "{:<8} {:>5} {:>5} {:>2} {:>2} {:>11} | {:>7.3} | {:>9.2} {:>7.1} | {:>9.2} {:>7.1} | {:>6.2}",
+                preset,
+                s.cin,
+                s.cout,
+                s.kernel,
+                s.stride,
+                format!("{}×{}", c.h, c.w),
+                gflop,
+                ours,
+                gflop / ours * 1e3,
+                reference,
+                gflop / reference * 1e3,
+                ours / reference
+            );
+            println!(
+                "{}",
+                serde_json::json!({
+                    "conv": {"preset": preset, "cin": s.cin, "cout": s.cout, "kernel": s.kernel,
+                    "stride": s.stride, "pad": s.pad, "h": c.h, "w": c.w},
+                    "gflop": gflop, "ours_ms": ours, "candle_ms": reference,
+                })
+            );
+        }
+        Ok(())
+    };
+    match threads {
+        0 => run(),
+        n => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .map_err(|e| osis::Error::Internal(e.to_string()))?
+            .install(run),
+    }
 }

@@ -33,7 +33,15 @@ pub struct osis_options {
     pub dbscan_min_points: i32,
     /// Unknown clusters with fewer points are not reported as instances (≥ 0).
     pub min_unknown_points: i32,
+    /// Threads of the engine's own for `osis_segment` (≥ 1). Negative or 0: the process-wide
+    /// pool (one thread per core, or `RAYON_NUM_THREADS`), shared by every engine without a
+    /// pool of its own, so that engines segmenting in parallel do not oversubscribe the cores.
+    /// Added in 0.2; a struct from 0.1, without it, is still accepted.
+    pub threads: i32,
 }
+
+/// Size of the options struct of version 0.1 (the fields before `threads`).
+const OPTIONS_V0_1_SIZE: usize = std::mem::offset_of!(osis_options, threads);
 
 /// Shared model state behind `osis_model` and every engine created from it.
 struct ModelHandle {
@@ -84,27 +92,57 @@ pub unsafe extern "C" fn osis_options_default(out: *mut osis_options) {
         dbscan_eps: -1.0,
         dbscan_min_points: -1,
         min_unknown_points: -1,
+        threads: -1,
     };
     // SAFETY: `out` is non-null and points to an osis_options (caller's contract).
     unsafe { out.write(d) };
 }
 
+/// What the options ask of an engine: inference parameters and threads (0: the shared pool).
+#[derive(Debug)]
+struct EngineOptions {
+    inference: InferenceConfig,
+    threads: usize,
+}
+
 /// The model's inference defaults with the options applied, validated.
-fn apply_options(model: &Model, options: *const osis_options) -> Result<InferenceConfig, Error> {
+fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOptions, Error> {
     let mut inf = model.config().inference.clone();
     if options.is_null() {
-        return Ok(inf);
+        return Ok(EngineOptions {
+            inference: inf,
+            threads: 0,
+        });
     }
     // SAFETY: non-null; read struct_size first, before trusting the rest of the struct.
     let size = unsafe { std::ptr::addr_of!((*options).struct_size).read_unaligned() };
-    if size != std::mem::size_of::<osis_options>() {
+    let ours = std::mem::size_of::<osis_options>();
+    if !(OPTIONS_V0_1_SIZE..=ours).contains(&size) {
         return Err(Error::InvalidArgument(format!(
-            "options.struct_size is {size}, this library expects {} (fill the options with osis_options_default)",
-            std::mem::size_of::<osis_options>()
+            "options.struct_size is {size}, this library takes {OPTIONS_V0_1_SIZE} (version 0.1) to {ours} (fill the options with osis_options_default)"
         )));
     }
-    // SAFETY: the struct is as large as ours.
-    let o = unsafe { options.read_unaligned() };
+    // Fields past the caller's struct_size (an older header) keep their defaults.
+    let mut o = osis_options {
+        struct_size: 0,
+        score_threshold: -1.0,
+        nms_iou_threshold: -1.0,
+        max_anchors: -1,
+        k_nearest: -1,
+        beta: -1.0,
+        dbscan_eps: -1.0,
+        dbscan_min_points: -1,
+        min_unknown_points: -1,
+        threads: -1,
+    };
+    // SAFETY: the caller's struct has `size` readable bytes, and size ≤ sizeof(ours).
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            options.cast::<u8>(),
+            std::ptr::addr_of_mut!(o).cast::<u8>(),
+            size,
+        )
+    };
     // Negative means "default"; otherwise the count must be at least `min`.
     let count = |v: i32, name: &str, min: usize| -> Result<Option<usize>, Error> {
         match v {
@@ -147,7 +185,17 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<Inferenc
             e.to_string().trim_start_matches("invalid argument: ")
         ))
     })?;
-    Ok(inf)
+    const MAX_THREADS: i32 = 1024;
+    if o.threads > MAX_THREADS {
+        return Err(Error::InvalidArgument(format!(
+            "options.threads is {}, at most {MAX_THREADS} (or ≤ 0 for the shared pool)",
+            o.threads
+        )));
+    }
+    Ok(EngineOptions {
+        inference: inf,
+        threads: o.threads.max(0) as usize,
+    })
 }
 
 unsafe fn path_arg(path: *const c_char) -> std::path::PathBuf {
@@ -232,12 +280,15 @@ unsafe fn engine_out(
     if out.is_null() {
         return null_arg("out_engine");
     }
-    let inf = match apply_options(&model.model, options) {
-        Ok(i) => i,
+    let opts = match apply_options(&model.model, options) {
+        Ok(o) => o,
         Err(e) => return fail(&e),
     };
     let mut session = Session::new(model.model.clone());
-    if let Err(e) = session.set_inference(inf) {
+    if let Err(e) = session
+        .set_inference(opts.inference)
+        .and_then(|()| session.set_threads(opts.threads))
+    {
         return fail(&e);
     }
     let e = Box::new(osis_engine {
@@ -517,7 +568,11 @@ mod tests {
         let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
         unsafe { osis_options_default(o.as_mut_ptr()) };
         let mut o = unsafe { o.assume_init() };
-        assert_eq!(apply_options(&m, &o).unwrap(), m.config().inference);
+        let got = apply_options(&m, &o).unwrap();
+        assert_eq!(
+            (got.inference, got.threads),
+            (m.config().inference.clone(), 0)
+        );
         o.beta = 2.0;
         assert!(apply_options(&m, &o)
             .unwrap_err()
@@ -530,11 +585,24 @@ mod tests {
             .to_string()
             .contains("k_nearest"));
         o.k_nearest = 2;
-        assert_eq!(apply_options(&m, &o).unwrap().k_nearest, 2);
-        o.struct_size = 8;
+        assert_eq!(apply_options(&m, &o).unwrap().inference.k_nearest, 2);
+        o.threads = 3;
+        assert_eq!(apply_options(&m, &o).unwrap().threads, 3);
+        o.threads = 5000;
         assert!(apply_options(&m, &o)
             .unwrap_err()
             .to_string()
-            .contains("struct_size"));
+            .contains("threads"));
+        // A 0.1 caller's struct ends before `threads`: accepted, threads left at the default.
+        o.struct_size = OPTIONS_V0_1_SIZE;
+        let got = apply_options(&m, &o).unwrap();
+        assert_eq!((got.inference.k_nearest, got.threads), (2, 0));
+        for bad in [8, std::mem::size_of::<osis_options>() + 4] {
+            o.struct_size = bad;
+            assert!(apply_options(&m, &o)
+                .unwrap_err()
+                .to_string()
+                .contains("struct_size"));
+        }
     }
 }

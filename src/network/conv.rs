@@ -2,9 +2,9 @@
 //! its own matmul speed here, and whose input gradient goes through a naive transposed conv).
 //!
 //! Forward: a direct convolution on NCHW tensors. Weights are packed once per layer as
-//! `[cout / 4][cin][ky][kx][4]`; the input is zero-padded and split into `stride` column phases, so
-//! every tap of a stride-2 kernel is a contiguous load. The register tile is 4 output channels ×
-//! 24 output pixels (12 AVX2 accumulators, one FMA per weight broadcast and input vector); rows
+//! `[cout / 6][cin][ky][kx][6]`; the input is zero-padded and split into `stride` column phases, so
+//! every tap of a stride-2 kernel is a contiguous load. The register tile is 6 output channels ×
+//! 16 output pixels (12 AVX2 accumulators, one FMA per weight broadcast and input vector); rows
 //! are spread over the current rayon pool. Bias (with batch-norm folded into it), a residual
 //! add and the ReLU are applied while the tile is still in registers' reach.
 //!
@@ -23,9 +23,10 @@ use rayon::prelude::*;
 
 const LANES: usize = 8;
 /// Output channels per register tile.
-const NJ: usize = 4;
-/// 8-wide vectors of output pixels per register tile.
-const NV: usize = 3;
+const NJ: usize = 6;
+/// 8-wide vectors of output pixels per register tile. 6 × 2 accumulators, 2 input vectors and
+/// one broadcast weight fit the 16 AVX2 registers (4 × 3 needs all 16 and spilled).
+const NV: usize = 2;
 
 /// The geometry of one convolution layer (square kernel, same stride and padding on both axes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -89,13 +90,13 @@ impl PackedConv {
                 }
             }
         }
-        let bias = match bias {
-            Some(b) => {
-                assert_eq!(b.len(), cout, "bias size");
-                b.to_vec()
-            }
-            None => vec![0.0; cout],
-        };
+        // Padded to whole blocks, so a tile may read a block's biases past cout.
+        let mut padded = vec![0.0; blocks * NJ];
+        if let Some(b) = bias {
+            assert_eq!(b.len(), cout, "bias size");
+            padded[..cout].copy_from_slice(b);
+        }
+        let bias = padded;
         Self {
             shape,
             weights,
@@ -108,61 +109,116 @@ impl PackedConv {
     }
 }
 
+/// One convolution as the network ran it: its shape and the input batch size.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvCall {
+    pub shape: ConvShape,
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+thread_local! {
+    static RECORDING: RefCell<Option<Vec<ConvCall>>> = const { RefCell::new(None) };
+}
+
+/// Run `f` and list the fused convolutions it ran on this thread, in order (the shapes a
+/// network actually uses, for benchmarks).
+pub fn record<R>(f: impl FnOnce() -> R) -> (R, Vec<ConvCall>) {
+    let outer = RECORDING.with(|r| r.borrow_mut().replace(Vec::new()));
+    let out = f();
+    let calls = RECORDING.with(|r| std::mem::replace(&mut *r.borrow_mut(), outer));
+    (out, calls.unwrap_or_default())
+}
+
 thread_local! {
     /// The padded, phase-split input of the calling thread, reused from call to call.
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Geometry of the prepared input of one image: `[ci][phase][row][col]`.
+///
+/// 3×3: zero-padded rows, columns split into `stride` phases (column c of phase ph holds padded
+/// column c·s + ph), so output row y reads prepared rows y·s .. y·s + 2. 1×1 (no padding): only
+/// the sampled pixels, `[ci][y][x] = x[ci][y·s][x·s]`, so output row y reads prepared row y.
 #[derive(Clone, Copy)]
 struct Prep {
     wq: usize,
     plane: usize,
     image: usize,
+    /// Prepared rows per output row.
+    row_step: usize,
+    /// The input itself already has this layout (1×1, stride 1, width a multiple of 8).
+    direct: bool,
 }
 
 impl Prep {
-    fn new(shape: &ConvShape, ho: usize, wo: usize) -> Self {
+    fn new(shape: &ConvShape, w: usize, ho: usize, wo: usize) -> Self {
         let (k, s) = (shape.kernel, shape.stride);
-        let wq = wo.div_ceil(LANES) * LANES + (k - 1) / s;
-        let plane = ((ho - 1) * s + k) * wq;
+        let wr = wo.div_ceil(LANES) * LANES;
+        let (wq, rows, phases, row_step) = if k == 1 {
+            (wr, ho, 1, 1)
+        } else {
+            (wr + (k - 1) / s, (ho - 1) * s + k, s, s)
+        };
+        let plane = rows * wq;
         Self {
             wq,
             plane,
-            image: shape.cin * s * plane,
+            image: shape.cin * phases * plane,
+            row_step,
+            direct: k == 1 && s == 1 && w % LANES == 0,
         }
     }
 }
 
-/// Zero-pad one image (cin, h, w) and split its columns into `stride` phases.
+/// Lay out one image (cin, h, w) as `prep` says.
 fn prepare(shape: &ConvShape, x: &[f32], h: usize, w: usize, prep: Prep, dst: &mut [f32]) {
     let (s, p) = (shape.stride, shape.pad);
     let rows = prep.plane / prep.wq;
-    dst.par_chunks_mut(s * prep.plane)
+    let phases = prep.image / (shape.cin * prep.plane);
+    dst.par_chunks_mut(phases * prep.plane)
         .zip(x.par_chunks(h * w))
         .for_each(|(d, src)| {
             d.fill(0.0);
-            for ph in 0..s {
-                // Column c of phase ph holds input column c·s + ph − p.
-                let lo = (p.saturating_sub(ph)).div_ceil(s);
-                let hi = if w + p > ph {
-                    ((w - 1 + p - ph) / s + 1).min(prep.wq)
-                } else {
-                    0
-                };
-                for r in 0..rows {
-                    let Some(iy) = r.checked_sub(p).filter(|&iy| iy < h) else {
-                        continue;
-                    };
-                    let row = &src[iy * w..(iy + 1) * w];
-                    let out = &mut d[ph * prep.plane + r * prep.wq..][..prep.wq];
-                    if s == 1 {
-                        out[lo..hi].copy_from_slice(&row[lo + ph - p..hi + ph - p]);
-                    } else {
-                        for c in lo..hi {
-                            out[c] = row[c * s + ph - p];
-                        }
+            if shape.kernel == 1 {
+                for (r, out) in d.chunks_exact_mut(prep.wq).enumerate() {
+                    let row = &src[r * s * w..][..w];
+                    for (o, v) in out.iter_mut().zip(row.iter().step_by(s)) {
+                        *o = *v;
                     }
+                }
+                return;
+            }
+            for r in 0..rows {
+                let Some(iy) = r.checked_sub(p).filter(|&iy| iy < h) else {
+                    continue;
+                };
+                let row = &src[iy * w..(iy + 1) * w];
+                let at = r * prep.wq;
+                if s == 1 {
+                    d[at + p..at + p + w].copy_from_slice(row);
+                    continue;
+                }
+                // Stride 2: padded column j = input column j − p goes to phase j % 2, column
+                // j / 2. One pass over pairs of padded columns (vectorisable deinterleave).
+                let (even, odd) = d[at..].split_at_mut(prep.plane);
+                let (even, odd) = (&mut even[..prep.wq], &mut odd[..prep.wq]);
+                let mut j = p; // padded index of input column 0
+                let mut c = 0;
+                if j % 2 == 1 {
+                    odd[j / 2] = row[0];
+                    j += 1;
+                    c = 1;
+                }
+                let pairs = ((w - c) / 2).min(prep.wq - j / 2);
+                for (k, pair) in row[c..c + 2 * pairs].chunks_exact(2).enumerate() {
+                    even[j / 2 + k] = pair[0];
+                    odd[j / 2 + k] = pair[1];
+                }
+                let last = c + 2 * pairs;
+                if last < w && (j / 2 + pairs) < prep.wq {
+                    even[j / 2 + pairs] = row[last];
                 }
             }
         });
@@ -181,12 +237,26 @@ impl SyncPtr {
     }
 }
 
-/// One register tile: `acc[j][v·8 + l]` = output channel `cb·4 + j`, pixel `x0 + v·8 + l` of the
-/// row whose first input row (phase 0) starts at `src`.
+/// Where a tile's results go: `out[j·stride + x]` for channel j < `channels` and pixel
+/// x < `pixels` of the tile, after `+ bias[j]`, `+ residual[j·stride + x]` and the ReLU.
+#[derive(Clone, Copy)]
+struct Epilogue {
+    out: *mut f32,
+    residual: *const f32,
+    bias: *const f32,
+    stride: usize,
+    channels: usize,
+    pixels: usize,
+    relu: bool,
+}
+
+/// One register tile: output channels `cb·NJ ..` × `V·8` pixels of one row, whose first
+/// prepared input (phase 0, first tap row) is at `src`; results through the epilogue.
 ///
 /// # Safety
 /// `src` must address a prepared image laid out as `prep` with at least `cin` channels and the
-/// tile's rows and columns inside it; `w` must hold `cin · K² · NJ` packed weights.
+/// tile's rows and columns inside it; `w` must hold `cin · K² · NJ` packed weights; the
+/// epilogue's pointers must cover its channels × pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)] // j and i index the accumulators and the loads together
@@ -195,7 +265,7 @@ unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
     prep: Prep,
     cin: usize,
     w: *const f32,
-    acc_out: &mut [[f32; LANES * NV]; NJ],
+    e: Epilogue,
 ) {
     use std::arch::x86_64::*;
     let mut acc = [[_mm256_setzero_ps(); V]; NJ];
@@ -219,9 +289,33 @@ unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
             }
         }
     }
-    for j in 0..NJ {
+    let zero = _mm256_setzero_ps();
+    // Lanes of the last vector that hold pixels of this tile.
+    let tail = e.pixels - (V - 1) * LANES;
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(tail as i32), lanes);
+    for j in 0..NJ.min(e.channels) {
+        let b = _mm256_broadcast_ss(&*e.bias.add(j));
         for i in 0..V {
-            _mm256_storeu_ps(acc_out[j].as_mut_ptr().add(i * LANES), acc[j][i]);
+            let at = j * e.stride + i * LANES;
+            let full = i + 1 < V || tail == LANES;
+            let mut y = _mm256_add_ps(acc[j][i], b);
+            if !e.residual.is_null() {
+                let r = if full {
+                    _mm256_loadu_ps(e.residual.add(at))
+                } else {
+                    _mm256_maskload_ps(e.residual.add(at), mask)
+                };
+                y = _mm256_add_ps(y, r);
+            }
+            if e.relu {
+                y = _mm256_max_ps(y, zero);
+            }
+            if full {
+                _mm256_storeu_ps(e.out.add(at), y);
+            } else {
+                _mm256_maskstore_ps(e.out.add(at), mask, y);
+            }
         }
     }
 }
@@ -236,7 +330,7 @@ unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
     prep: Prep,
     cin: usize,
     w: *const f32,
-    acc_out: &mut [[f32; LANES * NV]; NJ],
+    e: Epilogue,
 ) {
     let mut acc = [[[0.0f32; LANES]; V]; NJ];
     let mut wp = w;
@@ -247,8 +341,8 @@ unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
                 let p = base.add((kx % S) * prep.plane + ky * prep.wq + kx / S);
                 let mut v = [[0.0f32; LANES]; V];
                 for (i, vi) in v.iter_mut().enumerate() {
-                    for (l, e) in vi.iter_mut().enumerate() {
-                        *e = *p.add(i * LANES + l);
+                    for (l, x) in vi.iter_mut().enumerate() {
+                        *x = *p.add(i * LANES + l);
                     }
                 }
                 for (j, aj) in acc.iter_mut().enumerate() {
@@ -263,31 +357,31 @@ unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
             }
         }
     }
-    for j in 0..NJ {
-        for i in 0..V {
-            acc_out[j][i * LANES..(i + 1) * LANES].copy_from_slice(&acc[j][i]);
+    for j in 0..NJ.min(e.channels) {
+        for x in 0..e.pixels {
+            let at = j * e.stride + x;
+            let mut y = acc[j][x / LANES][x % LANES] + *e.bias.add(j);
+            if !e.residual.is_null() {
+                y += *e.residual.add(at);
+            }
+            *e.out.add(at) = if e.relu { y.max(0.0) } else { y };
         }
     }
 }
 
-type TileFn = unsafe fn(*const f32, Prep, usize, *const f32, &mut [[f32; LANES * NV]; NJ]);
+type TileFn = unsafe fn(*const f32, Prep, usize, *const f32, Epilogue);
 
 fn tile_fn(kernel: usize, stride: usize, vectors: usize) -> TileFn {
     macro_rules! pick {
         ($f:ident) => {
+            // 1×1 inputs are prepared subsampled: they read as stride 1.
             match (kernel, stride, vectors) {
-                (1, 1, 1) => $f::<1, 1, 1> as TileFn,
-                (1, 1, 2) => $f::<1, 1, 2>,
-                (1, 1, _) => $f::<1, 1, 3>,
-                (1, 2, 1) => $f::<1, 2, 1>,
-                (1, 2, 2) => $f::<1, 2, 2>,
-                (1, 2, _) => $f::<1, 2, 3>,
+                (1, _, 1) => $f::<1, 1, 1> as TileFn,
+                (1, _, _) => $f::<1, 1, NV>,
                 (3, 1, 1) => $f::<3, 1, 1>,
-                (3, 1, 2) => $f::<3, 1, 2>,
-                (3, 1, _) => $f::<3, 1, 3>,
-                (3, 2, 1) => $f::<3, 2, 1>,
-                (3, 2, 2) => $f::<3, 2, 2>,
-                _ => $f::<3, 2, 3>,
+                (3, 1, _) => $f::<3, 1, NV>,
+                (3, _, 1) => $f::<3, 2, 1>,
+                _ => $f::<3, 2, NV>,
             }
         };
     }
@@ -323,19 +417,24 @@ pub fn forward(
     if out.len() != out_len || residual.is_some_and(|r| r.len() != out_len) {
         bail!("conv output/residual size does not match {n}×{cout}×{ho}×{wo}");
     }
-    let prep = Prep::new(&shape, ho, wo);
+    let prep = Prep::new(&shape, w, ho, wo);
     let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
-    buf.resize(n * prep.image, 0.0);
-    for (img, dst) in buf.chunks_mut(prep.image).enumerate() {
-        prepare(
-            &shape,
-            &x[img * cin * h * w..][..cin * h * w],
-            h,
-            w,
-            prep,
-            dst,
-        );
-    }
+    let src: &[f32] = if prep.direct {
+        x
+    } else {
+        buf.resize(n * prep.image, 0.0);
+        for (img, dst) in buf.chunks_mut(prep.image).enumerate() {
+            prepare(
+                &shape,
+                &x[img * cin * h * w..][..cin * h * w],
+                h,
+                w,
+                prep,
+                dst,
+            );
+        }
+        &buf
+    };
 
     let vectors = wo.div_ceil(LANES);
     let tiles: Vec<(usize, TileFn)> = (0..vectors)
@@ -350,46 +449,39 @@ pub fn forward(
     let blocks = cout.div_ceil(NJ);
     let taps = shape.taps();
     let dst = SyncPtr(out.as_mut_ptr());
-    let src = &buf;
+    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     (0..n * ho).into_par_iter().for_each(|row| {
         let (img, y) = (row / ho, row % ho);
-        let mut acc = [[0.0f32; LANES * NV]; NJ];
-        // SAFETY: the prepared image has (ho−1)·s + k rows and wq ≥ 8·vectors + (k−1)/s columns
-        // per phase, which covers every load of every tile of this row.
+        // SAFETY: the prepared image has the rows of every tap of output row y and
+        // wq ≥ 8·vectors + (k−1)/s columns per phase, which covers every load of every tile.
         let row_src = unsafe {
             src.as_ptr()
-                .add(img * prep.image + y * shape.stride * prep.wq)
+                .add(img * prep.image + y * prep.row_step * prep.wq)
         };
-        for cb in 0..blocks {
-            let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
-            for &(v0, tile) in &tiles {
-                let x0 = v0 * LANES;
-                unsafe { tile(row_src.add(x0), prep, cin, wts, &mut acc) };
-                let nx = (wo - x0).min(NV * LANES);
-                for (j, a) in acc.iter().enumerate() {
-                    let co = cb * NJ + j;
-                    if co >= cout {
-                        break;
-                    }
-                    let at = ((img * cout + co) * ho + y) * wo + x0;
-                    let b = packed.bias[co];
-                    // SAFETY: (img, co, y, x0..x0+nx) is this task's own part of `out`.
-                    let o = unsafe { std::slice::from_raw_parts_mut(dst.get().add(at), nx) };
-                    match residual {
-                        Some(r) => {
-                            for ((o, &a), &r) in o.iter_mut().zip(&a[..nx]).zip(&r[at..at + nx]) {
-                                let v = a + b + r;
-                                *o = if relu { v.max(0.0) } else { v };
-                            }
-                        }
-                        None => {
-                            for (o, &a) in o.iter_mut().zip(&a[..nx]) {
-                                let v = a + b;
-                                *o = if relu { v.max(0.0) } else { v };
-                            }
-                        }
-                    }
-                }
+        // Tiles outer, channel blocks inner: the tile's input (cin × k rows × 18 floats) stays
+        // in L1 while the packed weights stream from L2 (6 floats per 12 FMAs against 16).
+        for &(v0, tile) in &tiles {
+            let x0 = v0 * LANES;
+            for cb in 0..blocks {
+                let co = cb * NJ;
+                let at = ((img * cout + co) * ho + y) * wo + x0;
+                let e = Epilogue {
+                    // SAFETY (all three): channels co.., row y, pixels x0.. of image img.
+                    out: unsafe { dst.get().add(at) },
+                    residual: if res == 0 {
+                        std::ptr::null()
+                    } else {
+                        unsafe { (res as *const f32).add(at) }
+                    },
+                    bias: unsafe { packed.bias.as_ptr().add(co) },
+                    stride: ho * wo,
+                    channels: cout - co,
+                    pixels: (wo - x0).min(NV * LANES),
+                    relu,
+                };
+                let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
+                // SAFETY: see above; this task alone writes row y of image img.
+                unsafe { tile(row_src.add(x0), prep, cin, wts, e) };
             }
         }
     });
@@ -820,6 +912,18 @@ impl FusedConv {
     /// `relu?(conv(x) + bias + residual?)`. Falls back to nothing: `x` must be f32 on the CPU.
     pub fn apply(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         let x = x.contiguous()?;
+        RECORDING.with(|r| -> Result<()> {
+            if let Some(calls) = r.borrow_mut().as_mut() {
+                let (n, _, h, w) = x.dims4()?;
+                calls.push(ConvCall {
+                    shape: self.shape(),
+                    n,
+                    h,
+                    w,
+                });
+            }
+            Ok(())
+        })?;
         match residual {
             None => x.apply_op1_no_bwd(&Fused { conv: self, relu }),
             Some(r) => x.apply_op2_no_bwd(&r.contiguous()?, &Fused { conv: self, relu }),

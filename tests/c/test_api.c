@@ -2,6 +2,7 @@
  * engine still working afterwards), osis_dbscan against a reference, versions.
  * usage: test_api WEIGHTS.safetensors  — prints "N passed, M failed" */
 #include <math.h>
+#include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -164,7 +165,16 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "struct_size");
     CHECK(e2 == NULL); /* out-parameters are written only on success */
     osis_options_default(&o);
+    o.threads = 100000;
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "threads");
+    osis_options_default(&o);
     o.k_nearest = 2;
+    CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
+    osis_free(e2);
+    /* a struct from 0.1 ends before `threads` and is still accepted */
+    osis_options_default(&o);
+    o.struct_size = offsetof(osis_options, threads);
+    e2 = NULL;
     CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
     osis_free(e2);
     osis_free(NULL);
@@ -174,12 +184,15 @@ static void test_model_sharing(const char *weights) {
     osis_model *m = NULL;
     osis_engine *a = NULL, *b = NULL;
     osis_result *ra = NULL, *rb = NULL;
+    osis_options one_thread;
     float pts[4 * N_POINTS];
     make_sweep(pts, 0.0f);
+    osis_options_default(&one_thread);
+    one_thread.threads = 1; /* b runs on a pool of its own: same results as a on the shared one */
     CHECK_ERR(osis_model_load(NULL, &m), OSIS_ERR_NULL_ARGUMENT, "weights_path");
     CHECK(osis_model_load(weights, &m) == OSIS_OK);
     CHECK(osis_create_with_model(m, NULL, &a) == OSIS_OK);
-    CHECK(osis_create_with_model(m, NULL, &b) == OSIS_OK);
+    CHECK(osis_create_with_model(m, &one_thread, &b) == OSIS_OK);
     osis_model_free(m); /* engines keep the model alive */
     CHECK(osis_push_sweep(a, pts, N_POINTS, 4, 1, IDENTITY) == OSIS_OK);
     CHECK(osis_push_sweep(b, pts, N_POINTS, 4, 1, IDENTITY) == OSIS_OK);

@@ -65,6 +65,11 @@ pub struct Augment {
     pub dropout: f32,
 }
 
+/// Largest augmentation rotation about z (rad). A full turn makes the small default network
+/// learn every heading from few streets: on one sweep its detection loss stayed at chance with
+/// ±π and fell with a fixed turn; ±π/4 (as PointPillars) keeps headings varied but learnable.
+const MAX_YAW: f64 = std::f64::consts::FRAC_PI_4;
+
 impl Augment {
     pub fn none() -> Self {
         Self {
@@ -77,7 +82,7 @@ impl Augment {
 
     pub fn random(rng: &mut SplitMix64) -> Self {
         Self {
-            yaw: rng.range(-std::f64::consts::PI, std::f64::consts::PI) as f32,
+            yaw: rng.range(-MAX_YAW, MAX_YAW) as f32,
             flip: rng.chance(0.5),
             scale: rng.range(0.95, 1.05) as f32,
             dropout: rng.range(0.0, 0.1) as f32,
@@ -105,6 +110,9 @@ pub fn positive_radius(o: &Object) -> f32 {
     (0.5 * o.length.min(o.width)).max(0.8)
 }
 const IGNORE_BAND: f32 = 1.0;
+/// Points (newest sweep) an object needs to be a detection positive. Fewer (far, occluded):
+/// its pixels are ignored, neither positive nor negative — no feature can tell it is there.
+const MIN_POSITIVE_POINTS: usize = 10;
 /// Margin around an object's box within which no pixel is a negative.
 const BOX_MARGIN: f32 = 0.5;
 
@@ -197,11 +205,17 @@ pub fn build(
         targets.push(target);
     }
     // Detection targets on the feature grid.
+    let mut seen = vec![0usize; objects.len()];
+    for t in &targets {
+        if let PointTarget::Thing(o) = *t {
+            seen[o] += 1;
+        }
+    }
     let (h, w) = cfg.feature_hw();
     let cell = cfg.feature_cell();
     let mut negatives = vec![vec![true; h * w]; num_things];
     let mut best: HashMap<(usize, usize), (f32, Positive)> = HashMap::new();
-    for o in &objects {
+    for (o, &seen) in objects.iter().zip(&seen) {
         let r = positive_radius(o);
         let reach = r + IGNORE_BAND;
         let col = |x: f32| ((x - cfg.roi.x[0]) / cell - 0.5).round() as i64;
@@ -228,7 +242,10 @@ pub fn build(
                 if d < reach || inside {
                     negatives[o.class][pix] = false;
                 }
-                if d < r && best.get(&(o.class, pix)).is_none_or(|(bd, _)| d < *bd) {
+                if d < r
+                    && seen >= MIN_POSITIVE_POINTS
+                    && best.get(&(o.class, pix)).is_none_or(|(bd, _)| d < *bd)
+                {
                     let target = [
                         o.center[0] - px,
                         o.center[1] - py,

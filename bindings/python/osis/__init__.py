@@ -55,6 +55,7 @@ class _Options(ctypes.Structure):
         ("dbscan_eps", ctypes.c_float),
         ("dbscan_min_points", ctypes.c_int32),
         ("min_unknown_points", ctypes.c_int32),
+        ("threads", ctypes.c_int32),
     ]
 
 
