@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 
 use crate::associate::{associate, Assignment, Association, ThingSet};
 use crate::bev;
@@ -86,12 +86,8 @@ impl Model {
                 bev::input_len(c)
             )));
         }
-        let x = Tensor::from_slice(
-            input,
-            (1, c.input_channels(), c.grid_h(), c.grid_w()),
-            &Device::Cpu,
-        )?;
-        let out = self.network.forward_t(&x, false)?;
+        let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
+        let out = self.network.forward_slice(input, dims)?;
         let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
         Ok(NetworkOutputs {
             detection: flat(&out.detection)?,

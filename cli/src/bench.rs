@@ -27,6 +27,10 @@ pub struct Args {
     /// Threads of the session's own (0: the process-wide pool, one per core).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Also run this many sessions at once, one OS thread each, on one model (each with
+    /// `--threads`), and report their combined frames per second.
+    #[arg(long, default_value_t = 1)]
+    sessions: usize,
     /// Time every convolution shape the network runs, ours against candle's reference conv
     /// (a table and one JSON line per shape), instead of the pipeline.
     #[arg(long)]
@@ -62,6 +66,12 @@ fn peak_rss_mb() -> f64 {
 
 struct Row {
     preset: String,
+    /// Median count and MiB of blocks ≥ 1 MiB that one `segment` allocates.
+    large_allocs: f64,
+    large_alloc_mb: f64,
+    /// Frames per second of one session, and of `sessions` sessions together.
+    fps: f64,
+    parallel_fps: Option<(usize, f64)>,
     points: usize,
     sweeps: usize,
     iterations: usize,
@@ -98,6 +108,44 @@ impl Drive {
     }
 }
 
+/// `args.sessions` sessions on one model, one OS thread each, every one segmenting its own copy
+/// of the drive: frames per second of all of them together (sweeps made beforehand).
+fn parallel_sessions(
+    model: &Arc<Model>,
+    drive: &Drive,
+    args: &Args,
+    iterations: usize,
+) -> osis::Result<(usize, f64)> {
+    let frames = model.config().sweeps + iterations;
+    let sweeps: Vec<_> = (0..frames).map(|t| drive.sweep(t)).collect();
+    let start = std::sync::Barrier::new(args.sessions);
+    let t0 = std::time::Instant::now();
+    std::thread::scope(|scope| -> osis::Result<()> {
+        let handles: Vec<_> = (0..args.sessions)
+            .map(|_| {
+                scope.spawn(|| -> osis::Result<()> {
+                    let mut session = Session::new(model.clone());
+                    session.set_threads(args.threads)?;
+                    start.wait();
+                    for (pts, pose, ts) in &sweeps {
+                        session.push_sweep(pts, 4, *ts, Some(pose))?;
+                        session.segment()?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join().expect("a session thread panicked")?;
+        }
+        Ok(())
+    })?;
+    Ok((
+        args.sessions,
+        (args.sessions * frames) as f64 / t0.elapsed().as_secs_f64(),
+    ))
+}
+
 fn bench_model(model: Arc<Model>, args: &Args, iterations: usize) -> osis::Result<Row> {
     let cfg = model.config().clone();
     let drive = Drive::new(args.points);
@@ -115,17 +163,32 @@ fn bench_model(model: Arc<Model>, args: &Args, iterations: usize) -> osis::Resul
     }
     session.segment()?; // warm-up
     let mut all = Vec::with_capacity(iterations);
+    let mut allocs = Vec::with_capacity(iterations);
     let mut n_points = 0;
+    let mut segment_s = 0.0;
     for _ in 0..iterations {
         n_points = push(&mut session, &mut t)?;
+        let (c0, b0) = crate::alloc::large_allocations();
+        let t0 = std::time::Instant::now();
         all.push(session.segment()?.timings);
+        segment_s += t0.elapsed().as_secs_f64();
+        let (c1, b1) = crate::alloc::large_allocations();
+        allocs.push(((c1 - c0) as f64, (b1 - b0) as f64 / (1 << 20) as f64));
     }
+    let fps = iterations as f64 / segment_s;
+    let parallel_fps = (args.sessions > 1)
+        .then(|| parallel_sessions(&model, &drive, args, iterations))
+        .transpose()?;
     if let Some(dir) = &args.dump {
         dump(dir, &model, session.input())?;
     }
     let m = |f: fn(&Timings) -> f64| median(all.iter().map(f).collect());
     Ok(Row {
         preset: cfg.name.clone(),
+        large_allocs: median(allocs.iter().map(|a| a.0).collect()),
+        large_alloc_mb: median(allocs.iter().map(|a| a.1).collect()),
+        fps,
+        parallel_fps,
         points: n_points,
         sweeps: session.num_sweeps(),
         iterations,
@@ -212,6 +275,16 @@ pub fn run(args: Args) -> osis::Result<()> {
     }
     println!("(median milliseconds per stage; {threads} threads; peak MB is the process's peak RSS so far)");
     for r in &rows {
+        print!(
+            "{}: {:.0} blocks ≥ 1 MiB ({:.1} MiB) allocated per frame; {:.1} frames/s",
+            r.preset, r.large_allocs, r.large_alloc_mb, r.fps
+        );
+        match r.parallel_fps {
+            Some((n, fps)) => println!("; {n} sessions at once: {fps:.1} frames/s together"),
+            None => println!(),
+        }
+    }
+    for r in &rows {
         let t = r.median;
         println!(
             "{}",
@@ -220,7 +293,10 @@ pub fn run(args: Args) -> osis::Result<()> {
                 "iterations": r.iterations,
                 "voxelize_ms": t.voxelize_ms, "network_ms": t.network_ms, "decode_ms": t.decode_ms,
                 "associate_ms": t.associate_ms, "cluster_ms": t.cluster_ms, "total_ms": t.total_ms,
-                "peak_rss_mb": r.peak_rss_mb,
+                "peak_rss_mb": r.peak_rss_mb, "large_allocs_per_frame": r.large_allocs,
+                "large_alloc_mb_per_frame": r.large_alloc_mb, "fps": r.fps,
+                "sessions": r.parallel_fps.map_or(1, |p| p.0),
+                "parallel_fps": r.parallel_fps.map(|p| p.1),
             })
         );
     }

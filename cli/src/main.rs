@@ -1,5 +1,6 @@
 //! `osis`: the command-line face of the SDK.
 
+mod alloc;
 mod bench;
 mod evaluate;
 mod picture;
@@ -12,6 +13,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use osis::{ModelConfig, Weights};
+
+#[global_allocator]
+static ALLOCATOR: alloc::Counting = alloc::Counting;
 
 #[derive(Parser)]
 #[command(name = "osis", version, about = "Open-set LiDAR instance segmentation")]

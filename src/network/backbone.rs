@@ -69,7 +69,15 @@ impl Backbone {
 
     /// (N, T·Z, H, W) → (N, C, H/4, W/4).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let mut x = self.stem.forward_t(x, train)?;
+        self.after_stem(self.stem.forward_t(x, train)?, train)
+    }
+
+    /// Inference on a borrowed (N, T·Z, H, W) buffer.
+    pub fn forward_slice(&self, x: &[f32], dims: (usize, usize, usize, usize)) -> Result<Tensor> {
+        self.after_stem(self.stem.forward_slice(x, dims)?, false)
+    }
+
+    fn after_stem(&self, mut x: Tensor, train: bool) -> Result<Tensor> {
         let mut scales = Vec::with_capacity(3);
         for stage in &self.stages {
             for block in stage {

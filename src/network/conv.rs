@@ -909,6 +909,27 @@ impl FusedConv {
         self.packed.shape
     }
 
+    /// `relu?(conv(x) + bias)` of a borrowed (n, cin, h, w) buffer, read in place.
+    pub fn apply_slice(
+        &self,
+        x: &[f32],
+        dims: (usize, usize, usize, usize),
+        relu: bool,
+    ) -> Result<Tensor> {
+        let (n, c, h, w) = dims;
+        let shape = self.packed.shape;
+        if c != shape.cin {
+            bail!(
+                "conv input has {c} channels, the layer expects {}",
+                shape.cin
+            );
+        }
+        let (ho, wo) = shape.out_hw(h, w)?;
+        let mut out = vec![0.0; n * shape.cout * ho * wo];
+        forward(&self.packed, x, n, h, w, None, relu, &mut out)?;
+        Tensor::from_vec(out, (n, shape.cout, ho, wo), &candle_core::Device::Cpu)
+    }
+
     /// `relu?(conv(x) + bias + residual?)`. Falls back to nothing: `x` must be f32 on the CPU.
     pub fn apply(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         let x = x.contiguous()?;

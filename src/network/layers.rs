@@ -131,6 +131,18 @@ impl ConvBn {
         self.apply(x, train, None, self.relu)
     }
 
+    /// The layer on a borrowed CPU buffer (N, C, H, W), read in place once folded (no copy of
+    /// the network input into a tensor).
+    pub fn forward_slice(&self, x: &[f32], dims: (usize, usize, usize, usize)) -> Result<Tensor> {
+        match &self.fused {
+            Some(f) => f.apply_slice(x, dims, self.relu),
+            None => self.forward_t(
+                &Tensor::from_slice(x, dims, &candle_core::Device::Cpu)?,
+                false,
+            ),
+        }
+    }
+
     /// `self(x) + residual` (no ReLU, whatever the layer's own setting).
     pub fn forward_add(&self, x: &Tensor, residual: &Tensor, train: bool) -> Result<Tensor> {
         self.apply(x, train, Some(residual), false)

@@ -52,9 +52,23 @@ impl Network {
     /// `input`: (N, T·Z, H, W).
     pub fn forward_t(&self, input: &Tensor, train: bool) -> Result<NetworkOutput> {
         let features = self.backbone.forward_t(input, train)?;
+        self.heads(&features, train)
+    }
+
+    /// Inference on a borrowed CPU buffer of shape `dims` = (N, T·Z, H, W), read in place.
+    pub fn forward_slice(
+        &self,
+        input: &[f32],
+        dims: (usize, usize, usize, usize),
+    ) -> Result<NetworkOutput> {
+        let features = self.backbone.forward_slice(input, dims)?;
+        self.heads(&features, false)
+    }
+
+    fn heads(&self, features: &Tensor, train: bool) -> Result<NetworkOutput> {
         Ok(NetworkOutput {
-            detection: self.det_head.forward_t(&features, train)?,
-            embedding: self.emb_head.forward_t(&features, train)?,
+            detection: self.det_head.forward_t(features, train)?,
+            embedding: self.emb_head.forward_t(features, train)?,
         })
     }
 }
