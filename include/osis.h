@@ -155,7 +155,8 @@ typedef struct {
    * Threads of the engine's own for `osis_segment` (≥ 1). Negative or 0: the process-wide
    * pool (one thread per core, or `RAYON_NUM_THREADS`), shared by every engine without a
    * pool of its own, so that engines segmenting in parallel do not oversubscribe the cores.
-   * Added in 0.2; a struct from 0.1, without it, is still accepted.
+   * The last field so far: a struct from an older header, which ends before it, is still
+   * accepted (threads then take the default).
    */
   int32_t threads;
 } osis_options;

@@ -32,6 +32,10 @@ pub struct Args {
     /// Points per sample for the embedding losses.
     #[arg(long, default_value_t = 3000)]
     max_points: usize,
+    /// Share of those points kept for points whose target is "unknown" (U), in [0, 0.5]; 0:
+    /// they are drawn with the stuff points.
+    #[arg(long, default_value_t = 0.0)]
+    unknown_share: f64,
     /// Disable augmentation (rotation, flip, scaling, point dropout).
     #[arg(long)]
     no_augment: bool,
@@ -50,6 +54,14 @@ pub fn run(a: Args) -> osis::Result<()> {
         checkpoint_every: a.checkpoint_every,
         resume: a.resume,
         max_points: a.max_points,
+        unknown_share: if (0.0..=0.5).contains(&a.unknown_share) {
+            a.unknown_share
+        } else {
+            return Err(osis::Error::InvalidArgument(format!(
+                "--unknown-share must be in [0, 0.5], got {}",
+                a.unknown_share
+            )));
+        },
         augment: !a.no_augment,
         only: None,
         quiet: false,

@@ -36,11 +36,12 @@ pub struct osis_options {
     /// Threads of the engine's own for `osis_segment` (≥ 1). Negative or 0: the process-wide
     /// pool (one thread per core, or `RAYON_NUM_THREADS`), shared by every engine without a
     /// pool of its own, so that engines segmenting in parallel do not oversubscribe the cores.
-    /// Added in 0.2; a struct from 0.1, without it, is still accepted.
+    /// The last field so far: a struct from an older header, which ends before it, is still
+    /// accepted (threads then take the default).
     pub threads: i32,
 }
 
-/// Size of the options struct of version 0.1 (the fields before `threads`).
+/// Size of the first published options struct (the fields before `threads`).
 const OPTIONS_V0_1_SIZE: usize = std::mem::offset_of!(osis_options, threads);
 
 /// Shared model state behind `osis_model` and every engine created from it.
@@ -119,7 +120,7 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     let ours = std::mem::size_of::<osis_options>();
     if !(OPTIONS_V0_1_SIZE..=ours).contains(&size) {
         return Err(Error::InvalidArgument(format!(
-            "options.struct_size is {size}, this library takes {OPTIONS_V0_1_SIZE} (version 0.1) to {ours} (fill the options with osis_options_default)"
+            "options.struct_size is {size}, this library takes {OPTIONS_V0_1_SIZE} (the first options struct) to {ours} (fill the options with osis_options_default)"
         )));
     }
     // Fields past the caller's struct_size (an older header) keep their defaults.
@@ -593,7 +594,7 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("threads"));
-        // A 0.1 caller's struct ends before `threads`: accepted, threads left at the default.
+        // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();
         assert_eq!((got.inference.k_nearest, got.threads), (2, 0));

@@ -171,7 +171,7 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.k_nearest = 2;
     CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
     osis_free(e2);
-    /* a struct from 0.1 ends before `threads` and is still accepted */
+    /* an older header's struct ends before `threads` and is still accepted */
     osis_options_default(&o);
     o.struct_size = offsetof(osis_options, threads);
     e2 = NULL;

@@ -59,6 +59,9 @@ pub struct TrainOptions {
     pub resume: Option<PathBuf>,
     /// Points per sample for the embedding losses.
     pub max_points: usize,
+    /// Share of that budget kept for points whose target is U (unknown objects and other
+    /// background are a few per cent of a sweep); 0: they share the rest with stuff.
+    pub unknown_share: f64,
     pub augment: bool,
     /// Only use these (sequence, sweep) samples (tests: one sweep).
     pub only: Option<(String, usize)>,
@@ -146,6 +149,7 @@ pub fn sample_loss(
     b: usize,
     s: &Sample,
     max_points: usize,
+    unknown_share: f64,
     rng: &mut SplitMix64,
 ) -> Result<(Tensor, Terms)> {
     let (h, w) = cfg.feature_hw();
@@ -218,7 +222,22 @@ pub fn sample_loss(
         }
     }
     things.truncate(max_points / 2);
-    others.truncate(max_points - things.len());
+    if unknown_share > 0.0 {
+        // Unknown-target points first, up to their share; stuff fills what is left.
+        let reserved =
+            ((max_points as f64 * unknown_share) as usize).min(max_points - things.len());
+        let (mut unknown, stuff): (Vec<usize>, Vec<usize>) = others
+            .into_iter()
+            .partition(|&i| s.targets[i] == PointTarget::Unknown);
+        unknown.truncate(reserved);
+        let rest = max_points - things.len() - unknown.len();
+        others = unknown
+            .into_iter()
+            .chain(stuff.into_iter().take(rest))
+            .collect();
+    } else {
+        others.truncate(max_points - things.len());
+    }
     let chosen: Vec<usize> = things.into_iter().chain(others).collect();
     let (emb_ce, emb_disc) = if chosen.is_empty() {
         (zero.clone(), zero.clone())
@@ -393,6 +412,12 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
     if items.is_empty() {
         return Err(Error::InvalidArgument("no training samples".into()));
     }
+    if start_step >= o.iterations {
+        return Err(Error::InvalidArgument(format!(
+            "the checkpoint is at step {start_step}: --iterations {} leaves nothing to train (it counts from step 0)",
+            o.iterations
+        )));
+    }
     let log_path = o.out.with_extension("csv");
     let mut log = std::fs::OpenOptions::new()
         .create(true)
@@ -402,7 +427,9 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
             path: log_path.clone(),
             source: e,
         })?;
-    if start_step == 0 {
+    // A new log gets the header (also when a resumed run writes to a new OUT).
+    let empty = log.metadata().map(|m| m.len() == 0).unwrap_or(true);
+    if empty {
         writeln!(log, "step,lr,total,{},seconds", Terms::NAMES.join(",")).map_err(|e| {
             Error::Io {
                 path: log_path.clone(),
@@ -449,7 +476,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
         let mut total: Option<Tensor> = None;
         let mut terms = Terms::default();
         for (b, s) in samples.iter().enumerate() {
-            let (l, tm) = sample_loss(&cfg, &out, b, s, o.max_points, &mut rng)?;
+            let (l, tm) = sample_loss(&cfg, &out, b, s, o.max_points, o.unknown_share, &mut rng)?;
             total = Some(match total {
                 Some(a) => (a + l).map_err(t)?,
                 None => l,

@@ -30,6 +30,7 @@ fn options(data: PathBuf, out: PathBuf, iterations: usize) -> TrainOptions {
         seed: 1,
         checkpoint_every: 5,
         resume: None,
+        unknown_share: 0.0,
         max_points: 1500,
         augment: false,
         only: Some(("00".into(), 2)),
