@@ -131,6 +131,15 @@ pub fn record<R>(f: impl FnOnce() -> R) -> (R, Vec<ConvCall>) {
     (out, calls.unwrap_or_default())
 }
 
+/// Add a call to the recording of this thread, if one is on.
+fn note_call(shape: ConvShape, (n, _, h, w): (usize, usize, usize, usize)) {
+    RECORDING.with(|r| {
+        if let Some(calls) = r.borrow_mut().as_mut() {
+            calls.push(ConvCall { shape, n, h, w });
+        }
+    });
+}
+
 thread_local! {
     /// The padded, phase-split input of the calling thread, reused from call to call.
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
@@ -153,7 +162,7 @@ struct Prep {
 }
 
 impl Prep {
-    fn new(shape: &ConvShape, w: usize, ho: usize, wo: usize) -> Self {
+    fn new(shape: &ConvShape, h: usize, w: usize, ho: usize, wo: usize) -> Self {
         let (k, s) = (shape.kernel, shape.stride);
         let wr = wo.div_ceil(LANES) * LANES;
         let (wq, rows, phases, row_step) = if k == 1 {
@@ -161,13 +170,17 @@ impl Prep {
         } else {
             (wr + (k - 1) / s, (ho - 1) * s + k, s, s)
         };
-        let plane = rows * wq;
+        // Planes a multiple of 4 KiB apart put a tile's loads from every channel in the same
+        // L1 set (4K aliasing: 256 × 256 planes ran 1×1 convs at a third of the speed). Such
+        // planes get 64 bytes of slack, and such an input is copied rather than read in place.
+        let aliased = |floats: usize| floats % 1024 == 0;
+        let plane = rows * wq + if aliased(rows * wq) { 16 } else { 0 };
         Self {
             wq,
             plane,
             image: shape.cin * phases * plane,
             row_step,
-            direct: k == 1 && s == 1 && w % LANES == 0,
+            direct: k == 1 && s == 1 && w % LANES == 0 && !aliased(h * w),
         }
     }
 }
@@ -417,7 +430,7 @@ pub fn forward(
     if out.len() != out_len || residual.is_some_and(|r| r.len() != out_len) {
         bail!("conv output/residual size does not match {n}×{cout}×{ho}×{wo}");
     }
-    let prep = Prep::new(&shape, w, ho, wo);
+    let prep = Prep::new(&shape, h, w, ho, wo);
     let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
     let src: &[f32] = if prep.direct {
         x
@@ -458,30 +471,33 @@ pub fn forward(
             src.as_ptr()
                 .add(img * prep.image + y * prep.row_step * prep.wq)
         };
+        let run = |v0: usize, tile: TileFn, cb: usize| {
+            let x0 = v0 * LANES;
+            let co = cb * NJ;
+            let at = ((img * cout + co) * ho + y) * wo + x0;
+            let e = Epilogue {
+                // SAFETY (all three): channels co.., row y, pixels x0.. of image img.
+                out: unsafe { dst.get().add(at) },
+                residual: if res == 0 {
+                    std::ptr::null()
+                } else {
+                    unsafe { (res as *const f32).add(at) }
+                },
+                bias: unsafe { packed.bias.as_ptr().add(co) },
+                stride: ho * wo,
+                channels: cout - co,
+                pixels: (wo - x0).min(NV * LANES),
+                relu,
+            };
+            let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
+            // SAFETY: see above; this task alone writes row y of image img.
+            unsafe { tile(row_src.add(x0), prep, cin, wts, e) };
+        };
         // Tiles outer, channel blocks inner: the tile's input (cin × k rows × 18 floats) stays
         // in L1 while the packed weights stream from L2 (6 floats per 12 FMAs against 16).
         for &(v0, tile) in &tiles {
-            let x0 = v0 * LANES;
             for cb in 0..blocks {
-                let co = cb * NJ;
-                let at = ((img * cout + co) * ho + y) * wo + x0;
-                let e = Epilogue {
-                    // SAFETY (all three): channels co.., row y, pixels x0.. of image img.
-                    out: unsafe { dst.get().add(at) },
-                    residual: if res == 0 {
-                        std::ptr::null()
-                    } else {
-                        unsafe { (res as *const f32).add(at) }
-                    },
-                    bias: unsafe { packed.bias.as_ptr().add(co) },
-                    stride: ho * wo,
-                    channels: cout - co,
-                    pixels: (wo - x0).min(NV * LANES),
-                    relu,
-                };
-                let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
-                // SAFETY: see above; this task alone writes row y of image img.
-                unsafe { tile(row_src.add(x0), prep, cin, wts, e) };
+                run(v0, tile, cb);
             }
         }
     });
@@ -918,6 +934,7 @@ impl FusedConv {
     ) -> Result<Tensor> {
         let (n, c, h, w) = dims;
         let shape = self.packed.shape;
+        note_call(shape, dims);
         if c != shape.cin {
             bail!(
                 "conv input has {c} channels, the layer expects {}",

@@ -389,6 +389,23 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
             (w, 0)
         }
     };
+    // What came before a resumed run (its own record, kept whole), and what the data is (the
+    // first lines of a Sim4D split's README name its seed and size).
+    let resumed_from: Option<serde_json::Value> = init
+        .metadata
+        .get("osis.training")
+        .and_then(|t| serde_json::from_str(t).ok())
+        .filter(|_| o.resume.is_some());
+    let data_spec = std::fs::read_to_string(o.data.join("README.md"))
+        .ok()
+        .map(|r| {
+            r.lines()
+                .take(4)
+                .collect::<Vec<_>>()
+                .join(" ")
+                .trim()
+                .to_string()
+        });
     let cfg = init.config.clone();
     let varmap = VarMap::new();
     let net =
@@ -538,6 +555,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
                     "command": o.command, "data": o.data.display().to_string(), "samples": items.len(),
                     "iterations": o.iterations, "batch": o.batch, "lr": o.lr, "seed": o.seed,
                     "steps_done": step + 1, "seconds_this_run": secs,
+                    "unknown_share": o.unknown_share, "data_spec": data_spec,
+                    "resumed_from": resumed_from,
                     "final_losses": Terms::NAMES.iter().zip(terms.values()).map(|(k, v)| (k.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
                 }).to_string()),
             ];
