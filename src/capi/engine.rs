@@ -77,26 +77,28 @@ impl ModelHandle {
     }
 }
 
+/// Every field at "the model's default" (negative), `struct_size` this library's.
+const DEFAULT_OPTIONS: osis_options = osis_options {
+    struct_size: std::mem::size_of::<osis_options>(),
+    score_threshold: -1.0,
+    nms_iou_threshold: -1.0,
+    max_anchors: -1,
+    k_nearest: -1,
+    beta: -1.0,
+    dbscan_eps: -1.0,
+    dbscan_min_points: -1,
+    min_unknown_points: -1,
+    threads: -1,
+};
+
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
 pub unsafe extern "C" fn osis_options_default(out: *mut osis_options) {
     if out.is_null() {
         return;
     }
-    let d = osis_options {
-        struct_size: std::mem::size_of::<osis_options>(),
-        score_threshold: -1.0,
-        nms_iou_threshold: -1.0,
-        max_anchors: -1,
-        k_nearest: -1,
-        beta: -1.0,
-        dbscan_eps: -1.0,
-        dbscan_min_points: -1,
-        min_unknown_points: -1,
-        threads: -1,
-    };
     // SAFETY: `out` is non-null and points to an osis_options (caller's contract).
-    unsafe { out.write(d) };
+    unsafe { out.write(DEFAULT_OPTIONS) };
 }
 
 /// What the options ask of an engine: inference parameters and threads (0: the shared pool).
@@ -124,18 +126,7 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
         )));
     }
     // Fields past the caller's struct_size (an older header) keep their defaults.
-    let mut o = osis_options {
-        struct_size: 0,
-        score_threshold: -1.0,
-        nms_iou_threshold: -1.0,
-        max_anchors: -1,
-        k_nearest: -1,
-        beta: -1.0,
-        dbscan_eps: -1.0,
-        dbscan_min_points: -1,
-        min_unknown_points: -1,
-        threads: -1,
-    };
+    let mut o = DEFAULT_OPTIONS;
     // SAFETY: the caller's struct has `size` readable bytes, and size ≤ sizeof(ours).
     unsafe {
         std::ptr::copy_nonoverlapping(

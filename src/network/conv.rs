@@ -947,7 +947,7 @@ impl FusedConv {
         Tensor::from_vec(out, (n, shape.cout, ho, wo), &candle_core::Device::Cpu)
     }
 
-    /// `relu?(conv(x) + bias + residual?)`. Falls back to nothing: `x` must be f32 on the CPU.
+    /// `relu?(conv(x) + bias + residual?)`; `x` (and the residual) must be f32 on the CPU.
     pub fn apply(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         let x = x.contiguous()?;
         RECORDING.with(|r| -> Result<()> {
