@@ -114,7 +114,8 @@ pub struct NetworkOutputs {
     pub unknown: f32,
 }
 
-/// What `segment` computes per point, kept so that a steady stream allocates no large buffer.
+/// What `segment` computes per point, kept from frame to frame so that a steady stream does not
+/// reallocate it.
 #[derive(Debug, Default)]
 struct Frame {
     /// Newest-sweep points inside the region, and their index in the pushed sweep.
