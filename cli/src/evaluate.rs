@@ -26,6 +26,9 @@ pub struct PredictArgs {
     /// Override β of eq. (2) (osis and oracle-both).
     #[arg(long)]
     beta: Option<f32>,
+    /// Override the detection score threshold τ (methods that use the model).
+    #[arg(long)]
+    score_threshold: Option<f32>,
 }
 
 #[derive(clap::Args)]
@@ -56,7 +59,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         Some(w) => Some(Arc::new(Model::load(w)?)),
         None => None,
     };
-    let r = predict(&ds, model, &method, &args.out)?;
+    let r = predict(&ds, model, &method, args.score_threshold, &args.out)?;
     println!(
         "{}: {} sweeps in {} sequences predicted in {:.1} s → {}",
         args.method,

@@ -204,11 +204,13 @@ pub struct PredictReport {
 }
 
 /// Run `method` over every sequence of `ds` (sweeps in order, with their poses) and write
-/// `out/sequences/NN/predictions/NNNNNN.label`.
+/// `out/sequences/NN/predictions/NNNNNN.label`. `score_threshold` overrides the model's τ
+/// (methods that use the model).
 pub fn predict(
     ds: &Dataset,
     model: Option<Arc<Model>>,
     method: &Method,
+    score_threshold: Option<f32>,
     out: &Path,
 ) -> Result<PredictReport> {
     let start = std::time::Instant::now();
@@ -231,6 +233,9 @@ pub fn predict(
             (Some(m), _) if method.needs_model() => {
                 let mut s = Session::new(m.clone());
                 let mut inf = s.inference().clone();
+                if let Some(tau) = score_threshold {
+                    inf.score_threshold = tau;
+                }
                 match method {
                     Method::Osis { beta: Some(b) } => inf.beta = *b,
                     Method::BottomUp => inf.beta = 1.0,
