@@ -254,15 +254,21 @@ pub fn predict(
         };
         for (i, pose) in poses.iter().enumerate() {
             let frame = ds.frame(seq, i)?;
-            let labels: Vec<u32> = match (&mut session, method) {
-                (Some(s), Method::Oracle(features)) => {
+            // Model methods: push the sweep (10 Hz timestamps) and segment it.
+            let seg = match &mut session {
+                Some(s) => {
                     s.push_sweep(
                         &frame.points.data,
                         frame.points.stride,
                         i as i64 * 100_000_000,
                         Some(pose),
                     )?;
-                    let seg = s.segment()?;
+                    Some(s.segment()?)
+                }
+                None => None,
+            };
+            let labels: Vec<u32> = match (&session, seg, method) {
+                (Some(s), Some(seg), Method::Oracle(features)) => {
                     let gt = frame.labels.as_ref().ok_or_else(|| {
                         Error::InvalidArgument(format!("the oracle needs labels ({seq}/{i})"))
                     })?;
@@ -275,14 +281,7 @@ pub fn predict(
                         *features,
                     )?
                 }
-                (Some(s), _) => {
-                    s.push_sweep(
-                        &frame.points.data,
-                        frame.points.stride,
-                        i as i64 * 100_000_000,
-                        Some(pose),
-                    )?;
-                    let seg = s.segment()?;
+                (Some(s), Some(seg), _) => {
                     let cfg = s.model().config();
                     seg.class_ids
                         .iter()
@@ -297,7 +296,7 @@ pub fn predict(
                         })
                         .collect::<Result<_>>()?
                 }
-                (None, Method::Euclid(p)) => {
+                (None, _, Method::Euclid(p)) => {
                     let pts: Vec<[f32; 3]> = frame.points.xyz().collect();
                     let (ground, clusters) = euclid(&pts, p);
                     ground
@@ -310,7 +309,7 @@ pub fn predict(
                         })
                         .collect::<Result<_>>()?
                 }
-                (None, _) => unreachable!("model methods have a session"),
+                _ => unreachable!("model methods have a session and a segmentation"),
             };
             write_labels(dir.join(format!("{i:06}.label")), &labels)?;
             report.sweeps += 1;
