@@ -21,6 +21,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+mod winograd;
+
 const LANES: usize = 8;
 /// Output channels per register tile.
 const NJ: usize = 6;
@@ -72,6 +74,8 @@ pub struct PackedConv {
     shape: ConvShape,
     weights: Vec<f32>,
     bias: Vec<f32>,
+    /// The Winograd transform of the weights, for the shapes [`winograd`] runs.
+    winograd: Option<winograd::WinogradWeights>,
 }
 
 impl PackedConv {
@@ -101,6 +105,8 @@ impl PackedConv {
             shape,
             weights,
             bias,
+            winograd: winograd::covers(&shape)
+                .then(|| winograd::WinogradWeights::new(&shape, weight)),
         }
     }
 
@@ -430,8 +436,32 @@ pub fn forward(
     if out.len() != out_len || residual.is_some_and(|r| r.len() != out_len) {
         bail!("conv output/residual size does not match {n}×{cout}×{ho}×{wo}");
     }
-    let prep = Prep::new(&shape, h, w, ho, wo);
     let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    match &packed.winograd {
+        Some(wino) => winograd::forward(packed, wino, x, n, h, w, residual, relu, out, &mut buf),
+        None => direct(packed, x, n, h, w, residual, relu, out, &mut buf),
+    }
+    SCRATCH.with(|s| *s.borrow_mut() = buf);
+    Ok(())
+}
+
+/// [`forward`] on the direct kernel, for any supported shape; `buf` holds the prepared input.
+#[allow(clippy::too_many_arguments)]
+fn direct(
+    packed: &PackedConv,
+    x: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    residual: Option<&[f32]>,
+    relu: bool,
+    out: &mut [f32],
+    buf: &mut Vec<f32>,
+) {
+    let shape = packed.shape;
+    let (cin, cout) = (shape.cin, shape.cout);
+    let (ho, wo) = shape.out_hw(h, w).expect("checked by forward");
+    let prep = Prep::new(&shape, h, w, ho, wo);
     let src: &[f32] = if prep.direct {
         x
     } else {
@@ -446,7 +476,7 @@ pub fn forward(
                 dst,
             );
         }
-        &buf
+        buf
     };
 
     let vectors = wo.div_ceil(LANES);
@@ -501,8 +531,6 @@ pub fn forward(
             }
         }
     });
-    SCRATCH.with(|s| *s.borrow_mut() = buf);
-    Ok(())
 }
 
 /// `col[(ci·k + ky)·k + kx][y·wo + x] = x[ci][y·s + ky − p][x·s + kx − p]` (zero outside).
@@ -1117,6 +1145,63 @@ mod tests {
             let fused = FusedConv::new(shape, &wt, Some(&b)).unwrap().unwrap();
             let got = fused.apply(&x, Some(&res), true).unwrap();
             assert!(rel_err(&got, &want) < 1e-5, "case {i} fused");
+        }
+    }
+
+    #[test]
+    fn winograd_matches_the_direct_kernel() {
+        // Odd and even sizes, widths under, at and over a vector of tiles, cout not a multiple
+        // of 6, several images; bias, residual and ReLU fused.
+        for (i, &(n, cin, cout, h, w)) in [
+            (1, 3, 5, 9, 13),
+            (2, 7, 8, 16, 16),
+            (1, 16, 21, 7, 40),
+            (2, 32, 32, 33, 35),
+            (1, 5, 13, 1, 1),
+            (1, 4, 7, 2, 50),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let shape = ConvShape {
+                cin,
+                cout,
+                kernel: 3,
+                stride: 1,
+                pad: 1,
+            };
+            if !winograd::covers(&shape) {
+                return; // no AVX2 here: the direct kernel runs these shapes anyway
+            }
+            let x = rand(&[n, cin, h, w], 500 + i as u64);
+            let wt = rand(&[cout, cin, 3, 3], 600 + i as u64);
+            let b = rand(&[cout], 700 + i as u64);
+            let res = rand(&[n, cout, h, w], 800 + i as u64);
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let packed = PackedConv::new(shape, &flat(&wt), Some(&flat(&b)));
+            assert!(packed.winograd.is_some());
+            let mut wino = vec![f32::NAN; n * cout * h * w];
+            let r = flat(&res);
+            forward(&packed, &flat(&x), n, h, w, Some(&r), true, &mut wino).unwrap();
+            let mut want = vec![0.0; wino.len()];
+            let mut buf = Vec::new();
+            direct(
+                &packed,
+                &flat(&x),
+                n,
+                h,
+                w,
+                Some(&r),
+                true,
+                &mut want,
+                &mut buf,
+            );
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = wino
+                .iter()
+                .zip(&want)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(err <= 1e-5 * scale, "case {i}: off by {err} of {scale}");
         }
     }
 

@@ -1,0 +1,399 @@
+//! Winograd F(2×2, 3×3) (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks",
+//! 2016) for the 3×3, stride-1, padding-1 layers, which carry most of the network's FLOPs.
+//!
+//! Each 2 × 2 block of outputs ("tile") is `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`, where `d` is the 4 × 4
+//! input patch under it and `g` the 3 × 3 kernel: 16 products per input channel instead of 36.
+//! Summed over input channels, the 16 products become 16 independent matrix products
+//! `M_ξ = U_ξ · V_ξ` (cout × cin by cin × tiles), which run on the same 6 × 16 AVX2 register
+//! tile as the direct kernel. One task transforms one row of tiles of one image, multiplies and
+//! transforms back, so its buffers stay in L2; bias, residual add and ReLU are fused into the
+//! output transform.
+//!
+//! The input is laid out by the stride-2 preparation of the direct kernel (zero-padded rows,
+//! even and odd columns apart): the four columns of tile `tx` are then `E[tx], O[tx], E[tx+1],
+//! O[tx+1]`, so eight neighbouring tiles are four contiguous loads per row.
+//!
+//! AVX2 + FMA only; elsewhere the direct kernel runs these layers.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::{prepare, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
+
+/// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][cout / 6][cin][6]` (zero-padded
+/// output channels), the layout of the register tile's broadcasts.
+#[derive(Debug)]
+pub(super) struct WinogradWeights {
+    u: Vec<f32>,
+}
+
+/// Whether this module runs `shape` on this CPU.
+pub(super) fn covers(shape: &ConvShape) -> bool {
+    shape.kernel == 3 && shape.stride == 1 && shape.pad == 1 && avx2()
+}
+
+fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+impl WinogradWeights {
+    /// `weight`: (cout, cin, 3, 3) row-major.
+    pub(super) fn new(shape: &ConvShape, weight: &[f32]) -> Self {
+        let (cin, cout) = (shape.cin, shape.cout);
+        let blocks = cout.div_ceil(NJ);
+        let mut u = vec![0.0; 16 * blocks * cin * NJ];
+        // G = [[1, 0, 0], [½, ½, ½], [½, −½, ½], [0, 0, 1]].
+        let gt = |g: [f32; 3]| {
+            [
+                g[0],
+                0.5 * (g[0] + g[1] + g[2]),
+                0.5 * (g[0] - g[1] + g[2]),
+                g[2],
+            ]
+        };
+        #[allow(clippy::needless_range_loop)] // i indexes the three columns together
+        for co in 0..cout {
+            for ci in 0..cin {
+                let g = &weight[(co * cin + ci) * 9..][..9];
+                // G g (4 × 3), column by column, then (G g) Gᵀ row by row.
+                let cols: Vec<[f32; 4]> = (0..3).map(|c| gt([g[c], g[3 + c], g[6 + c]])).collect();
+                for i in 0..4 {
+                    let row = gt([cols[0][i], cols[1][i], cols[2][i]]);
+                    for (j, v) in row.into_iter().enumerate() {
+                        let xi = i * 4 + j;
+                        u[((xi * blocks + co / NJ) * cin + ci) * NJ + co % NJ] = v;
+                    }
+                }
+            }
+        }
+        Self { u }
+    }
+}
+
+thread_local! {
+    /// One task's transformed input and products, reused from task to task on a worker.
+    static TILES: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn forward(
+    packed: &PackedConv,
+    wino: &WinogradWeights,
+    x: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    residual: Option<&[f32]>,
+    relu: bool,
+    out: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let shape = packed.shape;
+    let (cin, cout) = (shape.cin, shape.cout);
+    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    // Tiles per row, padded to whole vectors; the prepared phases carry one more column.
+    let tp = tw.div_ceil(LANES) * LANES;
+    let wq = tp + 1;
+    let rows = 2 * th + 2;
+    let plane = rows * wq + if (rows * wq) % 1024 == 0 { 16 } else { 0 };
+    let prep = Prep {
+        wq,
+        plane,
+        image: cin * 2 * plane,
+        row_step: 2,
+        direct: false,
+    };
+    let layout = ConvShape { stride: 2, ..shape };
+    scratch.resize(n * prep.image, 0.0);
+    for (img, dst) in scratch.chunks_mut(prep.image).enumerate() {
+        prepare(
+            &layout,
+            &x[img * cin * h * w..][..cin * h * w],
+            h,
+            w,
+            prep,
+            dst,
+        );
+    }
+    let src: &[f32] = scratch;
+    let blocks = cout.div_ceil(NJ);
+    let coutp = blocks * NJ;
+    let dst = SyncPtr(out.as_mut_ptr());
+    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
+    (0..n * th).into_par_iter().for_each(|unit| {
+        let (img, ty) = (unit / th, unit % th);
+        TILES.with(|t| {
+            let (v, m) = &mut *t.borrow_mut();
+            v.resize(16 * cin * tp, 0.0);
+            m.resize(16 * coutp * tp, 0.0);
+            let e = Epilogue {
+                // SAFETY: image img's output (and residual) planes; this task writes only rows
+                // 2·ty and 2·ty + 1 of them.
+                out: unsafe { dst.get().add(img * cout * h * w) },
+                residual: if res == 0 {
+                    std::ptr::null()
+                } else {
+                    unsafe { (res as *const f32).add(img * cout * h * w) }
+                },
+                bias: packed.bias.as_ptr(),
+                stride: h * w,
+                channels: cout,
+                pixels: w,
+                relu,
+            };
+            // SAFETY: the prepared image has rows 2·ty .. 2·ty + 3 and wq = tp + 1 columns per
+            // phase; v and m hold 16 × cin × tp and 16 × coutp × tp floats; wino.u holds
+            // 16 × blocks × cin × 6.
+            unsafe {
+                let base = src.as_ptr().add(img * prep.image + 2 * ty * wq);
+                input_transform(base, prep, cin, tp, v.as_mut_ptr());
+                for xi in 0..16 {
+                    products(
+                        wino.u.as_ptr().add(xi * blocks * cin * NJ),
+                        v.as_ptr().add(xi * cin * tp),
+                        cin,
+                        blocks,
+                        tp,
+                        m.as_mut_ptr().add(xi * coutp * tp),
+                    );
+                }
+                output_transform(m.as_ptr(), coutp * tp, tp, tw, ty, h, e);
+            }
+        });
+    });
+}
+
+/// `V[ξ][ci][tx] = (Bᵀ d B)_ξ` for the tiles of one tile row, eight at a time, with
+/// Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]].
+///
+/// # Safety
+/// `base` addresses the first of four prepared rows of channel 0 (as `prep`); `v` holds
+/// 16 × cin × tp floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)] // j indexes the four rows' columns together
+unsafe fn input_transform(base: *const f32, prep: Prep, cin: usize, tp: usize, v: *mut f32) {
+    use std::arch::x86_64::*;
+    for ci in 0..cin {
+        let even = base.add(ci * 2 * prep.plane);
+        let odd = even.add(prep.plane);
+        for tv in (0..tp).step_by(LANES) {
+            // Row transform: a[r] = d[r] B for each of the four rows.
+            let mut a = [[_mm256_setzero_ps(); 4]; 4];
+            for (r, ar) in a.iter_mut().enumerate() {
+                let e0 = _mm256_loadu_ps(even.add(r * prep.wq + tv));
+                let o0 = _mm256_loadu_ps(odd.add(r * prep.wq + tv));
+                let e1 = _mm256_loadu_ps(even.add(r * prep.wq + tv + 1));
+                let o1 = _mm256_loadu_ps(odd.add(r * prep.wq + tv + 1));
+                *ar = [
+                    _mm256_sub_ps(e0, e1),
+                    _mm256_add_ps(o0, e1),
+                    _mm256_sub_ps(e1, o0),
+                    _mm256_sub_ps(o0, o1),
+                ];
+            }
+            // Column transform: Bᵀ a.
+            for j in 0..4 {
+                let col = [
+                    _mm256_sub_ps(a[0][j], a[2][j]),
+                    _mm256_add_ps(a[1][j], a[2][j]),
+                    _mm256_sub_ps(a[2][j], a[1][j]),
+                    _mm256_sub_ps(a[1][j], a[3][j]),
+                ];
+                for (i, c) in col.into_iter().enumerate() {
+                    _mm256_storeu_ps(v.add(((i * 4 + j) * cin + ci) * tp + tv), c);
+                }
+            }
+        }
+    }
+}
+
+/// `M_ξ = U_ξ · V_ξ`: (blocks·6 × cin) by (cin × tp), on 6 × 16 register tiles.
+///
+/// # Safety
+/// `u` holds blocks × cin × 6 floats, `v` cin × tp, `m` blocks·6 × tp; tp is a multiple of 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn products(
+    u: *const f32,
+    v: *const f32,
+    cin: usize,
+    blocks: usize,
+    tp: usize,
+    m: *mut f32,
+) {
+    let mut t0 = 0;
+    while t0 < tp {
+        if tp - t0 >= 2 * LANES {
+            for cb in 0..blocks {
+                product_tile::<2>(
+                    u.add(cb * cin * NJ),
+                    v.add(t0),
+                    cin,
+                    tp,
+                    m.add(cb * NJ * tp + t0),
+                );
+            }
+            t0 += 2 * LANES;
+        } else {
+            for cb in 0..blocks {
+                product_tile::<1>(
+                    u.add(cb * cin * NJ),
+                    v.add(t0),
+                    cin,
+                    tp,
+                    m.add(cb * NJ * tp + t0),
+                );
+            }
+            t0 += LANES;
+        }
+    }
+}
+
+/// One 6 × (V·8) tile of `M_ξ`.
+///
+/// # Safety
+/// As [`products`], for the tile's 6 rows and V·8 columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)]
+unsafe fn product_tile<const V: usize>(
+    u: *const f32,
+    v: *const f32,
+    cin: usize,
+    tp: usize,
+    m: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm256_setzero_ps(); V]; NJ];
+    for ci in 0..cin {
+        let mut x = [_mm256_setzero_ps(); V];
+        for (i, xi) in x.iter_mut().enumerate() {
+            *xi = _mm256_loadu_ps(v.add(ci * tp + i * LANES));
+        }
+        let wp = u.add(ci * NJ);
+        for (j, aj) in acc.iter_mut().enumerate() {
+            let wv = _mm256_broadcast_ss(&*wp.add(j));
+            for i in 0..V {
+                aj[i] = _mm256_fmadd_ps(wv, x[i], aj[i]);
+            }
+        }
+    }
+    for j in 0..NJ {
+        for i in 0..V {
+            _mm256_storeu_ps(m.add(j * tp + i * LANES), acc[j][i]);
+        }
+    }
+}
+
+/// `Y = Aᵀ M A` per tile, with Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]], then bias, residual and
+/// ReLU; writes output rows 2·ty and 2·ty + 1 (the second only if it exists) of every channel.
+///
+/// # Safety
+/// `m` holds 16 blocks of `xi_stride` floats, each (coutp × tp); the epilogue addresses one
+/// image's output (and residual) planes of `e.stride` = h·w floats each, `e.pixels` = w wide.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)]
+unsafe fn output_transform(
+    m: *const f32,
+    xi_stride: usize,
+    tp: usize,
+    tw: usize,
+    ty: usize,
+    h: usize,
+    e: Epilogue,
+) {
+    use std::arch::x86_64::*;
+    let w = e.pixels;
+    let zero = _mm256_setzero_ps();
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    for co in 0..e.channels {
+        let bias = _mm256_broadcast_ss(&*e.bias.add(co));
+        for tv in (0..tw).step_by(LANES) {
+            let at = |xi: usize| _mm256_loadu_ps(m.add(xi * xi_stride + co * tp + tv));
+            // Aᵀ M: two rows of four.
+            let mut s = [[zero; 4]; 2];
+            for j in 0..4 {
+                let (m0, m1, m2, m3) = (at(j), at(4 + j), at(8 + j), at(12 + j));
+                s[0][j] = _mm256_add_ps(_mm256_add_ps(m0, m1), m2);
+                s[1][j] = _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3);
+            }
+            // (Aᵀ M) A: two columns per row; tile k's outputs are columns 2k and 2k + 1.
+            let x0 = 2 * tv;
+            let valid = (w - x0).min(2 * LANES);
+            for (a, sa) in s.iter().enumerate() {
+                let y = 2 * ty + a;
+                if y >= h {
+                    break;
+                }
+                let left = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(sa[0], sa[1]), sa[2]), bias);
+                let right = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(sa[1], sa[2]), sa[3]), bias);
+                let lo = _mm256_unpacklo_ps(left, right);
+                let hi = _mm256_unpackhi_ps(left, right);
+                let halves = [
+                    _mm256_permute2f128_ps(lo, hi, 0x20),
+                    _mm256_permute2f128_ps(lo, hi, 0x31),
+                ];
+                for (k, mut out) in halves.into_iter().enumerate() {
+                    let first = k * LANES;
+                    if first >= valid {
+                        break;
+                    }
+                    let count = (valid - first).min(LANES);
+                    let offset = co * e.stride + y * w + x0 + first;
+                    let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(count as i32), lanes);
+                    let full = count == LANES;
+                    if !e.residual.is_null() {
+                        let r = if full {
+                            _mm256_loadu_ps(e.residual.add(offset))
+                        } else {
+                            _mm256_maskload_ps(e.residual.add(offset), mask)
+                        };
+                        out = _mm256_add_ps(out, r);
+                    }
+                    if e.relu {
+                        out = _mm256_max_ps(out, zero);
+                    }
+                    if full {
+                        _mm256_storeu_ps(e.out.add(offset), out);
+                    } else {
+                        _mm256_maskstore_ps(e.out.add(offset), mask, out);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn input_transform(_: *const f32, _: Prep, _: usize, _: usize, _: *mut f32) {
+    unreachable!("covers() is false off x86_64")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn products(_: *const f32, _: *const f32, _: usize, _: usize, _: usize, _: *mut f32) {
+    unreachable!("covers() is false off x86_64")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn output_transform(
+    _: *const f32,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: Epilogue,
+) {
+    unreachable!("covers() is false off x86_64")
+}
