@@ -8,9 +8,10 @@
 //! Neighbour search: the points are sorted into a grid of eps-sized cells over three of their
 //! coordinates (those with the widest spread: for eq. (2)'s features usually the metric ones),
 //! so that every neighbour of a point lies in the 3 × 3 × 3 cells around its own, and those cells' points sit in nine
-//! contiguous runs of the sorted copy. The full-dimension distance then decides. Work runs per
+//! contiguous runs of the sorted copy. The full-dimension distance then decides; the sorted copy
+//! pads each point with zeros to whole 8-float blocks, so a distance is a few vector operations. Work runs per
 //! cell on rayon: core flags (each count stops at `min_points`), core–core unions on a lock-free
-//! union-find, border points. A [`Dbscan`] keeps its buffers from call to call.
+//! union-find (the distance is tested first, so only neighbours touch it), border points. A [`Dbscan`] keeps its buffers from call to call.
 //!
 //! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
 //! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
@@ -28,8 +29,22 @@ pub const MAX_DIM: usize = 32;
 /// Label of a noise point.
 pub const NOISE: i32 = -1;
 
+/// Floats per point in the sorted copy: the dimension padded with zeros to whole 8-lane
+/// blocks, so that a distance is a few full-width vector operations.
+fn padded(dim: usize) -> usize {
+    dim.div_ceil(8) * 8
+}
+
+/// Squared distance of two padded points.
 fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+    let mut acc = [0f32; 8];
+    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+        for k in 0..8 {
+            let d = x[k] - y[k];
+            acc[k] += d * d;
+        }
+    }
+    acc.iter().sum()
 }
 
 /// DBSCAN of `features` (`n × dim`, row-major). Returns one label per point: 0, 1, … or −1.
@@ -104,11 +119,12 @@ impl Dbscan {
             }));
         self.order.par_sort_unstable();
         self.sorted.clear();
-        self.sorted.par_extend(
-            self.order
-                .par_iter()
-                .flat_map_iter(|&(_, i)| features[i as usize * dim..][..dim].iter().copied()),
-        );
+        let pad = padded(dim) - dim;
+        self.sorted
+            .par_extend(self.order.par_iter().flat_map_iter(|&(_, i)| {
+                let p = &features[i as usize * dim..][..dim];
+                p.iter().copied().chain(std::iter::repeat_n(0.0, pad))
+            }));
         self.cells.clear();
         for (pos, &(c, _)) in self.order.iter().enumerate() {
             if self.cells.last().is_none_or(|&(last, _)| last != c) {
@@ -187,7 +203,8 @@ impl Dbscan {
     }
 
     fn point(&self, dim: usize, pos: usize) -> &[f32] {
-        &self.sorted[pos * dim..(pos + 1) * dim]
+        let stride = padded(dim);
+        &self.sorted[pos * stride..(pos + 1) * stride]
     }
 
     fn mark_cores(&self, dim: usize, eps2: f32, min_points: usize) {
@@ -254,14 +271,17 @@ impl Dbscan {
                 let mut root = self.find(i as u32);
                 for &(lo, hi) in runs {
                     for j in (lo as usize).max(i + 1)..hi as usize {
-                        if !self.core[j].load(Relaxed) || self.parent[j].load(Relaxed) == root {
+                        if !self.core[j].load(Relaxed)
+                            || self.parent[j].load(Relaxed) == root
+                            || sq_dist(p, self.point(dim, j)) > eps2
+                        {
                             continue;
                         }
                         if self.find(j as u32) == root {
                             // Hang j straight under the root (an ancestor of j is always a
                             // valid parent), so the next look at it is one load.
                             self.parent[j].store(root, Relaxed);
-                        } else if sq_dist(p, self.point(dim, j)) <= eps2 {
+                        } else {
                             self.union(i as u32, j as u32);
                             root = self.find(i as u32);
                         }
@@ -412,12 +432,10 @@ mod tests {
     fn reference(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Vec<i32> {
         let n = features.len() / dim;
         let pt = |i: usize| &features[i * dim..(i + 1) * dim];
+        let d2 =
+            |a: &[f32], b: &[f32]| -> f32 { a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum() };
         let nb: Vec<Vec<usize>> = (0..n)
-            .map(|i| {
-                (0..n)
-                    .filter(|&j| sq_dist(pt(i), pt(j)) <= eps * eps)
-                    .collect()
-            })
+            .map(|i| (0..n).filter(|&j| d2(pt(i), pt(j)) <= eps * eps).collect())
             .collect();
         let core: Vec<bool> = nb.iter().map(|v| v.len() >= min_points).collect();
         let mut labels = vec![-1; n];
