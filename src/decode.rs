@@ -229,24 +229,44 @@ pub fn point_embeddings(
     let cell = cfg.feature_cell();
     out.clear();
     out.resize(points.len() * f, 0.0);
-    out.par_chunks_mut(f)
-        .zip(points.par_iter())
-        .for_each(|(dst, p)| {
-            let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
-            let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
-            let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], cfg.z_step()), z);
-            for (yi, wy) in ys {
-                for (xi, wx) in xs {
-                    let pix = &point_hwc[(yi * w + xi) * c..][..c];
-                    for (zi, wz) in zs {
-                        let wgt = wy * wx * wz;
-                        if wgt == 0.0 {
-                            continue;
-                        }
-                        for (d, s) in dst.iter_mut().zip(&pix[zi * f..(zi + 1) * f]) {
-                            *d += wgt * s;
+    // Chunks of points per task, and channels in blocks of 8 accumulated over the (at most 8)
+    // corners in registers.
+    const CHUNK: usize = 512;
+    out.par_chunks_mut(f * CHUNK)
+        .zip(points.par_chunks(CHUNK))
+        .for_each(|(dst, pts)| {
+            for (dst, p) in dst.chunks_exact_mut(f).zip(pts) {
+                let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
+                let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
+                let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], cfg.z_step()), z);
+                let mut corners = [(0usize, 0f32); 8];
+                let mut nc = 0;
+                for (yi, wy) in ys {
+                    for (xi, wx) in xs {
+                        for (zi, wz) in zs {
+                            let wgt = wy * wx * wz;
+                            if wgt != 0.0 {
+                                corners[nc] = ((yi * w + xi) * c + zi * f, wgt);
+                                nc += 1;
+                            }
                         }
                     }
+                }
+                for (b, d) in dst.chunks_mut(8).enumerate() {
+                    let mut acc = [0f32; 8];
+                    for &(at, wgt) in &corners[..nc] {
+                        let src = &point_hwc[at + 8 * b..][..d.len()];
+                        if let Ok(src) = <&[f32; 8]>::try_from(src) {
+                            for k in 0..8 {
+                                acc[k] += wgt * src[k];
+                            }
+                        } else {
+                            for (a, s) in acc.iter_mut().zip(src) {
+                                *a += wgt * s;
+                            }
+                        }
+                    }
+                    d.copy_from_slice(&acc[..d.len()]);
                 }
             }
         });
