@@ -423,6 +423,61 @@ pub fn forward(
     relu: bool,
     out: &mut [f32],
 ) -> Result<()> {
+    let out_len = check(packed, x, n, h, w, residual)?;
+    if out.len() != out_len {
+        bail!("conv output has {} values, expected {out_len}", out.len());
+    }
+    run(
+        packed,
+        x,
+        n,
+        h,
+        w,
+        residual,
+        relu,
+        SyncPtr(out.as_mut_ptr()),
+    );
+    Ok(())
+}
+
+/// [`forward`] into a new buffer, which is not zeroed first: the kernels write every element
+/// (zeroing the outputs of one frame took about 2 ms).
+fn forward_new(
+    packed: &PackedConv,
+    x: &[f32],
+    (n, h, w): (usize, usize, usize),
+    residual: Option<&[f32]>,
+    relu: bool,
+) -> Result<Vec<f32>> {
+    let len = check(packed, x, n, h, w, residual)?;
+    let mut out: Vec<std::mem::MaybeUninit<f32>> = Vec::with_capacity(len);
+    // SAFETY: MaybeUninit elements need no initialisation.
+    unsafe { out.set_len(len) };
+    run(
+        packed,
+        x,
+        n,
+        h,
+        w,
+        residual,
+        relu,
+        SyncPtr(out.as_mut_ptr().cast()),
+    );
+    let mut out = std::mem::ManuallyDrop::new(out);
+    // SAFETY: `run` wrote all `len` floats (every output channel, row and column of every
+    // image); the allocation is the one `out` owned, with its capacity.
+    Ok(unsafe { Vec::from_raw_parts(out.as_mut_ptr().cast(), len, out.capacity()) })
+}
+
+/// The output length of a conv call, after checking the input and residual sizes.
+fn check(
+    packed: &PackedConv,
+    x: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    residual: Option<&[f32]>,
+) -> Result<usize> {
     let shape = packed.shape;
     let (ho, wo) = shape.out_hw(h, w)?;
     let (cin, cout) = (shape.cin, shape.cout);
@@ -433,16 +488,30 @@ pub fn forward(
         );
     }
     let out_len = n * cout * ho * wo;
-    if out.len() != out_len || residual.is_some_and(|r| r.len() != out_len) {
-        bail!("conv output/residual size does not match {n}×{cout}×{ho}×{wo}");
+    if residual.is_some_and(|r| r.len() != out_len) {
+        bail!("conv residual size does not match {n}×{cout}×{ho}×{wo}");
     }
+    Ok(out_len)
+}
+
+/// Run the layer into `out` (n × cout × ho × wo floats, sizes checked), writing every element.
+#[allow(clippy::too_many_arguments)]
+fn run(
+    packed: &PackedConv,
+    x: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    residual: Option<&[f32]>,
+    relu: bool,
+    out: SyncPtr,
+) {
     let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
     match &packed.winograd {
         Some(wino) => winograd::forward(packed, wino, x, n, h, w, residual, relu, out, &mut buf),
         None => direct(packed, x, n, h, w, residual, relu, out, &mut buf),
     }
     SCRATCH.with(|s| *s.borrow_mut() = buf);
-    Ok(())
 }
 
 /// [`forward`] on the direct kernel, for any supported shape; `buf` holds the prepared input.
@@ -455,7 +524,7 @@ fn direct(
     w: usize,
     residual: Option<&[f32]>,
     relu: bool,
-    out: &mut [f32],
+    dst: SyncPtr,
     buf: &mut Vec<f32>,
 ) {
     let shape = packed.shape;
@@ -491,7 +560,6 @@ fn direct(
         .collect();
     let blocks = cout.div_ceil(NJ);
     let taps = shape.taps();
-    let dst = SyncPtr(out.as_mut_ptr());
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     (0..n * ho).into_par_iter().for_each(|row| {
         let (img, y) = (row / ho, row % ho);
@@ -780,16 +848,12 @@ impl CustomOp2 for ConvOp {
         }
         let packed = PackedConv::new(shape, f32_slice(s2, l2, "conv weight")?, None);
         let (ho, wo) = shape.out_hw(h, w)?;
-        let mut out = vec![0.0; n * shape.cout * ho * wo];
-        forward(
+        let out = forward_new(
             &packed,
             f32_slice(s1, l1, "conv input")?,
-            n,
-            h,
-            w,
+            (n, h, w),
             None,
             false,
-            &mut out,
         )?;
         Ok((CpuStorage::F32(out), Shape::from((n, shape.cout, ho, wo))))
     }
@@ -970,8 +1034,7 @@ impl FusedConv {
             );
         }
         let (ho, wo) = shape.out_hw(h, w)?;
-        let mut out = vec![0.0; n * shape.cout * ho * wo];
-        forward(&self.packed, x, n, h, w, None, relu, &mut out)?;
+        let out = forward_new(&self.packed, x, (n, h, w), None, relu)?;
         Tensor::from_vec(out, (n, shape.cout, ho, wo), &candle_core::Device::Cpu)
     }
 
@@ -1032,16 +1095,12 @@ impl Fused<'_> {
             }
             None => None,
         };
-        let mut out = vec![0.0; out_shape.elem_count()];
-        forward(
+        let out = forward_new(
             &self.conv.packed,
             f32_slice(s1, l1, "conv input")?,
-            n,
-            h,
-            w,
+            (n, h, w),
             r,
             self.relu,
-            &mut out,
         )?;
         Ok((CpuStorage::F32(out), out_shape))
     }
@@ -1183,19 +1242,12 @@ mod tests {
             let mut wino = vec![f32::NAN; n * cout * h * w];
             let r = flat(&res);
             forward(&packed, &flat(&x), n, h, w, Some(&r), true, &mut wino).unwrap();
-            let mut want = vec![0.0; wino.len()];
+            let mut want = vec![f32::NAN; wino.len()];
             let mut buf = Vec::new();
-            direct(
-                &packed,
-                &flat(&x),
-                n,
-                h,
-                w,
-                Some(&r),
-                true,
-                &mut want,
-                &mut buf,
-            );
+            let out = SyncPtr(want.as_mut_ptr());
+            direct(&packed, &flat(&x), n, h, w, Some(&r), true, out, &mut buf);
+            // Both kernels write every output element.
+            assert!(wino.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
             let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
             let err = wino
                 .iter()

@@ -94,7 +94,7 @@ pub(super) fn forward(
     w: usize,
     residual: Option<&[f32]>,
     relu: bool,
-    out: &mut [f32],
+    dst: SyncPtr,
     scratch: &mut Vec<f32>,
 ) {
     let shape = packed.shape;
@@ -127,7 +127,6 @@ pub(super) fn forward(
     let src: &[f32] = scratch;
     let blocks = cout.div_ceil(NJ);
     let coutp = blocks * NJ;
-    let dst = SyncPtr(out.as_mut_ptr());
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     (0..n * th).into_par_iter().for_each(|unit| {
         let (img, ty) = (unit / th, unit % th);
