@@ -146,8 +146,13 @@ fn note_call(shape: ConvShape, (n, _, h, w): (usize, usize, usize, usize)) {
     });
 }
 
+/// Floats of one band of prepared input rows (192 KiB: within L2 beside the weights).
+const BAND_FLOATS: usize = 48 * 1024;
+
 thread_local! {
-    /// The padded, phase-split input of the calling thread, reused from call to call.
+    /// One band of prepared input rows of a direct convolution, per worker.
+    static BAND: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// The padded, phase-split input of a Winograd call on the calling thread, reused.
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
@@ -193,54 +198,66 @@ impl Prep {
 
 /// Lay out one image (cin, h, w) as `prep` says.
 fn prepare(shape: &ConvShape, x: &[f32], h: usize, w: usize, prep: Prep, dst: &mut [f32]) {
-    let (s, p) = (shape.stride, shape.pad);
     let rows = prep.plane / prep.wq;
     let phases = prep.image / (shape.cin * prep.plane);
     dst.par_chunks_mut(phases * prep.plane)
         .zip(x.par_chunks(h * w))
-        .for_each(|(d, src)| {
-            d.fill(0.0);
-            if shape.kernel == 1 {
-                for (r, out) in d.chunks_exact_mut(prep.wq).enumerate() {
-                    let row = &src[r * s * w..][..w];
-                    for (o, v) in out.iter_mut().zip(row.iter().step_by(s)) {
-                        *o = *v;
-                    }
-                }
-                return;
+        .for_each(|(d, src)| prepare_rows(shape, src, h, w, prep, 0..rows, d));
+}
+
+/// Prepared rows `rows` of one input channel `src` (h, w) into `d` (its phases, `prep.plane`
+/// floats apart), row `rows.start` first.
+fn prepare_rows(
+    shape: &ConvShape,
+    src: &[f32],
+    h: usize,
+    w: usize,
+    prep: Prep,
+    rows: std::ops::Range<usize>,
+    d: &mut [f32],
+) {
+    let (s, p) = (shape.stride, shape.pad);
+    d.fill(0.0);
+    for (r, row_index) in rows.enumerate() {
+        let at = r * prep.wq;
+        if shape.kernel == 1 {
+            let Some(row) = src.get(row_index * s * w..row_index * s * w + w) else {
+                continue;
+            };
+            for (o, v) in d[at..at + prep.wq].iter_mut().zip(row.iter().step_by(s)) {
+                *o = *v;
             }
-            for r in 0..rows {
-                let Some(iy) = r.checked_sub(p).filter(|&iy| iy < h) else {
-                    continue;
-                };
-                let row = &src[iy * w..(iy + 1) * w];
-                let at = r * prep.wq;
-                if s == 1 {
-                    d[at + p..at + p + w].copy_from_slice(row);
-                    continue;
-                }
-                // Stride 2: padded column j = input column j − p goes to phase j % 2, column
-                // j / 2. One pass over pairs of padded columns (vectorisable deinterleave).
-                let (even, odd) = d[at..].split_at_mut(prep.plane);
-                let (even, odd) = (&mut even[..prep.wq], &mut odd[..prep.wq]);
-                let mut j = p; // padded index of input column 0
-                let mut c = 0;
-                if j % 2 == 1 {
-                    odd[j / 2] = row[0];
-                    j += 1;
-                    c = 1;
-                }
-                let pairs = ((w - c) / 2).min(prep.wq - j / 2);
-                for (k, pair) in row[c..c + 2 * pairs].chunks_exact(2).enumerate() {
-                    even[j / 2 + k] = pair[0];
-                    odd[j / 2 + k] = pair[1];
-                }
-                let last = c + 2 * pairs;
-                if last < w && (j / 2 + pairs) < prep.wq {
-                    even[j / 2 + pairs] = row[last];
-                }
-            }
-        });
+            continue;
+        }
+        let Some(iy) = row_index.checked_sub(p).filter(|&iy| iy < h) else {
+            continue;
+        };
+        let row = &src[iy * w..(iy + 1) * w];
+        if s == 1 {
+            d[at + p..at + p + w].copy_from_slice(row);
+            continue;
+        }
+        // Stride 2: padded column j = input column j − p goes to phase j % 2, column j / 2.
+        // One pass over pairs of padded columns (vectorisable deinterleave).
+        let (even, odd) = d[at..].split_at_mut(prep.plane);
+        let (even, odd) = (&mut even[..prep.wq], &mut odd[..prep.wq]);
+        let mut j = p; // padded index of input column 0
+        let mut c = 0;
+        if j % 2 == 1 {
+            odd[j / 2] = row[0];
+            j += 1;
+            c = 1;
+        }
+        let pairs = ((w - c) / 2).min(prep.wq - j / 2);
+        for (k, pair) in row[c..c + 2 * pairs].chunks_exact(2).enumerate() {
+            even[j / 2 + k] = pair[0];
+            odd[j / 2 + k] = pair[1];
+        }
+        let last = c + 2 * pairs;
+        if last < w && (j / 2 + pairs) < prep.wq {
+            even[j / 2 + pairs] = row[last];
+        }
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -506,15 +523,17 @@ fn run(
     relu: bool,
     out: SyncPtr,
 ) {
-    let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
     match &packed.winograd {
-        Some(wino) => winograd::forward(packed, wino, x, n, h, w, residual, relu, out, &mut buf),
-        None => direct(packed, x, n, h, w, residual, relu, out, &mut buf),
+        Some(wino) => {
+            let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+            winograd::forward(packed, wino, x, n, h, w, residual, relu, out, &mut buf);
+            SCRATCH.with(|s| *s.borrow_mut() = buf);
+        }
+        None => direct(packed, x, n, h, w, residual, relu, out),
     }
-    SCRATCH.with(|s| *s.borrow_mut() = buf);
 }
 
-/// [`forward`] on the direct kernel, for any supported shape; `buf` holds the prepared input.
+/// [`forward`] on the direct kernel, for any supported shape.
 #[allow(clippy::too_many_arguments)]
 fn direct(
     packed: &PackedConv,
@@ -525,29 +544,11 @@ fn direct(
     residual: Option<&[f32]>,
     relu: bool,
     dst: SyncPtr,
-    buf: &mut Vec<f32>,
 ) {
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
     let (ho, wo) = shape.out_hw(h, w).expect("checked by forward");
     let prep = Prep::new(&shape, h, w, ho, wo);
-    let src: &[f32] = if prep.direct {
-        x
-    } else {
-        buf.resize(n * prep.image, 0.0);
-        for (img, dst) in buf.chunks_mut(prep.image).enumerate() {
-            prepare(
-                &shape,
-                &x[img * cin * h * w..][..cin * h * w],
-                h,
-                w,
-                prep,
-                dst,
-            );
-        }
-        buf
-    };
-
     let vectors = wo.div_ceil(LANES);
     let tiles: Vec<(usize, TileFn)> = (0..vectors)
         .step_by(NV)
@@ -561,14 +562,9 @@ fn direct(
     let blocks = cout.div_ceil(NJ);
     let taps = shape.taps();
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
-    (0..n * ho).into_par_iter().for_each(|row| {
-        let (img, y) = (row / ho, row % ho);
-        // SAFETY: the prepared image has the rows of every tap of output row y and
-        // wq ≥ 8·vectors + (k−1)/s columns per phase, which covers every load of every tile.
-        let row_src = unsafe {
-            src.as_ptr()
-                .add(img * prep.image + y * prep.row_step * prep.wq)
-        };
+    // Output row y of image img, whose first prepared input row is at `row_src` (laid out as
+    // `p`).
+    let row = |img: usize, y: usize, row_src: *const f32, p: Prep| {
         let run = |v0: usize, tile: TileFn, cb: usize| {
             let x0 = v0 * LANES;
             let co = cb * NJ;
@@ -588,8 +584,10 @@ fn direct(
                 relu,
             };
             let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
-            // SAFETY: see above; this task alone writes row y of image img.
-            unsafe { tile(row_src.add(x0), prep, cin, wts, e) };
+            // SAFETY: the prepared rows hold every tap of output row y, with
+            // wq ≥ 8·vectors + (k−1)/s columns per phase, which covers every load of every
+            // tile; this task alone writes row y of image img.
+            unsafe { tile(row_src.add(x0), p, cin, wts, e) };
         };
         // Tiles outer, channel blocks inner: the tile's input (cin × k rows × 18 floats) stays
         // in L1 while the packed weights stream from L2 (6 floats per 12 FMAs against 16).
@@ -598,6 +596,58 @@ fn direct(
                 run(v0, tile, cb);
             }
         }
+    };
+    if prep.direct {
+        (0..n * ho).into_par_iter().for_each(|r| {
+            let (img, y) = (r / ho, r % ho);
+            // SAFETY: row y of image img of the input itself.
+            row(
+                img,
+                y,
+                unsafe { x.as_ptr().add(img * cin * h * w + y * w) },
+                prep,
+            );
+        });
+        return;
+    }
+    // Bands of output rows, each preparing its own input rows into a buffer that stays in L2
+    // (preparing the whole image first sent it through memory twice: 10 MB for the stem).
+    let phases = prep.image / (cin * prep.plane);
+    let halo = shape.kernel - prep.row_step.min(shape.kernel);
+    let per_row = cin * phases * prep.wq;
+    let band = ((BAND_FLOATS / per_row).saturating_sub(halo) / prep.row_step)
+        .clamp(1, ho.div_ceil(8).max(1));
+    let rows_b = (band - 1) * prep.row_step + shape.kernel;
+    let plane_b = rows_b * prep.wq
+        + if (rows_b * prep.wq) % 1024 == 0 {
+            16
+        } else {
+            0
+        };
+    let prep_b = Prep {
+        plane: plane_b,
+        image: cin * phases * plane_b,
+        ..prep
+    };
+    let bands = ho.div_ceil(band);
+    (0..n * bands).into_par_iter().for_each(|t| {
+        let (img, y0) = (t / bands, t % bands * band);
+        let y1 = (y0 + band).min(ho);
+        let r0 = y0 * prep.row_step;
+        let rows = r0..r0 + (y1 - 1 - y0) * prep.row_step + shape.kernel;
+        BAND.with(|b| {
+            let buf = &mut *b.borrow_mut();
+            buf.resize(prep_b.image, 0.0);
+            let image = &x[img * cin * h * w..][..cin * h * w];
+            for (d, src) in buf.chunks_mut(phases * plane_b).zip(image.chunks(h * w)) {
+                prepare_rows(&shape, src, h, w, prep_b, rows.clone(), d);
+            }
+            for y in y0..y1 {
+                // SAFETY: prepared row (y − y0)·row_step of the band, inside the buffer.
+                let row_src = unsafe { buf.as_ptr().add((y - y0) * prep.row_step * prep.wq) };
+                row(img, y, row_src, prep_b);
+            }
+        });
     });
 }
 
@@ -1173,6 +1223,8 @@ mod tests {
         (1, 4, 6, 12, 17, 1, 2),
         (1, 24, 32, 20, 20, 3, 1),
         (1, 16, 21, 7, 40, 3, 1),
+        // Rows wide enough that a band holds fewer output rows than the clamp allows.
+        (1, 24, 8, 64, 320, 3, 2),
     ];
 
     #[test]
@@ -1243,9 +1295,8 @@ mod tests {
             let r = flat(&res);
             forward(&packed, &flat(&x), n, h, w, Some(&r), true, &mut wino).unwrap();
             let mut want = vec![f32::NAN; wino.len()];
-            let mut buf = Vec::new();
             let out = SyncPtr(want.as_mut_ptr());
-            direct(&packed, &flat(&x), n, h, w, Some(&r), true, out, &mut buf);
+            direct(&packed, &flat(&x), n, h, w, Some(&r), true, out);
             // Both kernels write every output element.
             assert!(wino.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
             let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
