@@ -1225,6 +1225,8 @@ mod tests {
         (1, 16, 21, 7, 40, 3, 1),
         // Rows wide enough that a band holds fewer output rows than the clamp allows.
         (1, 24, 8, 64, 320, 3, 2),
+        // 128 × 8 = 1024 floats per plane: the 4K-aliasing slack, on a 1×1 layer.
+        (1, 2, 3, 128, 8, 1, 1),
     ];
 
     #[test]
