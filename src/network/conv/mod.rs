@@ -172,6 +172,12 @@ struct Prep {
     direct: bool,
 }
 
+/// Planes a multiple of 4 KiB apart put a tile's loads from every channel in the same L1 set
+/// (4K aliasing: 256 × 256 planes ran 1×1 convs at a third of the speed).
+fn aliased(floats: usize) -> bool {
+    floats % 1024 == 0
+}
+
 impl Prep {
     fn new(shape: &ConvShape, h: usize, w: usize, ho: usize, wo: usize) -> Self {
         let (k, s) = (shape.kernel, shape.stride);
@@ -181,10 +187,8 @@ impl Prep {
         } else {
             (wr + (k - 1) / s, (ho - 1) * s + k, s, s)
         };
-        // Planes a multiple of 4 KiB apart put a tile's loads from every channel in the same
-        // L1 set (4K aliasing: 256 × 256 planes ran 1×1 convs at a third of the speed). Such
-        // planes get 64 bytes of slack, and such an input is copied rather than read in place.
-        let aliased = |floats: usize| floats % 1024 == 0;
+        // Aliased planes get 64 bytes of slack, and such an input is copied rather than read
+        // in place.
         let plane = rows * wq + if aliased(rows * wq) { 16 } else { 0 };
         Self {
             wq,
@@ -547,6 +551,14 @@ fn direct(
 ) {
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
+    // A 1×1 stride-1 layer read in place is one long row per image, so no vector is wasted on
+    // the end of each row (a third of a 20 × 20 map's lanes were); tasks split that row.
+    let (h, w) =
+        if shape.kernel == 1 && shape.stride == 1 && (h * w) % LANES == 0 && !aliased(h * w) {
+            (1, h * w)
+        } else {
+            (h, w)
+        };
     let (ho, wo) = shape.out_hw(h, w).expect("checked by forward");
     let prep = Prep::new(&shape, h, w, ho, wo);
     let vectors = wo.div_ceil(LANES);
@@ -564,7 +576,7 @@ fn direct(
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     // Output row y of image img, whose first prepared input row is at `row_src` (laid out as
     // `p`).
-    let row = |img: usize, y: usize, row_src: *const f32, p: Prep| {
+    let row = |img: usize, y: usize, row_src: *const f32, p: Prep, tiles: &[(usize, TileFn)]| {
         let run = |v0: usize, tile: TileFn, cb: usize| {
             let x0 = v0 * LANES;
             let co = cb * NJ;
@@ -591,22 +603,23 @@ fn direct(
         };
         // Tiles outer, channel blocks inner: the tile's input (cin × k rows × 18 floats) stays
         // in L1 while the packed weights stream from L2 (6 floats per 12 FMAs against 16).
-        for &(v0, tile) in &tiles {
+        for &(v0, tile) in tiles {
             for cb in 0..blocks {
                 run(v0, tile, cb);
             }
         }
     };
     if prep.direct {
-        (0..n * ho).into_par_iter().for_each(|r| {
+        // Tiles per task: all of a row, or 64-pixel pieces of a flattened image.
+        let chunk = if ho == 1 { 4 } else { tiles.len() };
+        let pieces = tiles.len().div_ceil(chunk);
+        (0..n * ho * pieces).into_par_iter().for_each(|t| {
+            let (r, c) = (t / pieces, t % pieces);
             let (img, y) = (r / ho, r % ho);
+            let mine = &tiles[c * chunk..((c + 1) * chunk).min(tiles.len())];
             // SAFETY: row y of image img of the input itself.
-            row(
-                img,
-                y,
-                unsafe { x.as_ptr().add(img * cin * h * w + y * w) },
-                prep,
-            );
+            let row_src = unsafe { x.as_ptr().add(img * cin * h * w + y * w) };
+            row(img, y, row_src, prep, mine);
         });
         return;
     }
@@ -645,7 +658,7 @@ fn direct(
             for y in y0..y1 {
                 // SAFETY: prepared row (y − y0)·row_step of the band, inside the buffer.
                 let row_src = unsafe { buf.as_ptr().add((y - y0) * prep.row_step * prep.wq) };
-                row(img, y, row_src, prep_b);
+                row(img, y, row_src, prep_b, &tiles);
             }
         });
     });
@@ -1227,6 +1240,9 @@ mod tests {
         (1, 24, 8, 64, 320, 3, 2),
         // 128 × 8 = 1024 floats per plane: the 4K-aliasing slack, on a 1×1 layer.
         (1, 2, 3, 128, 8, 1, 1),
+        // 1×1 on planes of whole vectors: read in place as one row per image, split in pieces.
+        (2, 5, 7, 6, 12, 1, 1),
+        (1, 9, 13, 20, 20, 1, 1),
     ];
 
     #[test]
