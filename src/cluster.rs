@@ -5,13 +5,15 @@
 //! and a border point reachable from several clusters joins the lowest-numbered one — exactly
 //! what scikit-learn's DBSCAN outputs on the same data.
 //!
-//! Neighbour search: the points are sorted into a grid of eps-sized cells over three of their
-//! coordinates (those with the widest spread: for eq. (2)'s features usually the metric ones),
-//! so that every neighbour of a point lies in the 3 × 3 × 3 cells around its own, and those cells' points sit in nine
-//! contiguous runs of the sorted copy. The full-dimension distance then decides; the sorted copy
-//! pads each point with zeros to whole 8-float blocks, so a distance is a few vector operations. Work runs per
-//! cell on rayon: core flags (each count stops at `min_points`), core–core unions on a lock-free
-//! union-find (the distance is tested first, so only neighbours touch it), border points. A [`Dbscan`] keeps its buffers from call to call.
+//! Neighbour search: the points are sorted into a grid of cells of side eps / 2 over three of
+//! their coordinates (those with the widest spread: for eq. (2)'s features usually the metric
+//! ones), so that every neighbour of a point lies in the 5 × 5 × 5 cells around its own, and
+//! those cells' points sit in 25 contiguous runs of the sorted copy (58 % of the points that
+//! 3 × 3 × 3 cells of side eps hold). The full-dimension distance then decides; the sorted copy
+//! pads each point with zeros to whole 8-float blocks, so a distance is a few vector
+//! operations. Work runs per cell on rayon: core flags (each count stops at `min_points`),
+//! core–core unions on a lock-free union-find (the distance is tested first, so only neighbours
+//! touch it), border points. A [`Dbscan`] keeps its buffers from call to call.
 //!
 //! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
 //! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
@@ -102,11 +104,11 @@ impl Dbscan {
         Ok(&self.labels)
     }
 
-    /// Bucket the points into cells of side eps over their first min(dim, 3) coordinates.
+    /// Bucket the points into cells of side eps / REACH over three of their coordinates.
     fn sort(&mut self, features: &[f32], dim: usize, eps: f32) {
         // A hair wider than eps, in f64: two points within eps never land two cells apart,
         // whatever the rounding of their coordinates.
-        let side = eps as f64 * (1.0 + 1e-6);
+        let side = eps as f64 * (1.0 + 1e-6) / REACH as f64;
         let axes = grid_axes(features, dim);
         self.order.clear();
         self.order
@@ -118,13 +120,17 @@ impl Dbscan {
                 (c, i as u32)
             }));
         self.order.par_sort_unstable();
-        self.sorted.clear();
-        let pad = padded(dim) - dim;
+        let stride = padded(dim);
+        self.sorted.resize(self.order.len() * stride, 0.0);
         self.sorted
-            .par_extend(self.order.par_iter().flat_map_iter(|&(_, i)| {
-                let p = &features[i as usize * dim..][..dim];
-                p.iter().copied().chain(std::iter::repeat_n(0.0, pad))
-            }));
+            .par_chunks_mut(stride * 256)
+            .zip(self.order.par_chunks(256))
+            .for_each(|(dst, order)| {
+                for (d, &(_, i)) in dst.chunks_exact_mut(stride).zip(order) {
+                    d[..dim].copy_from_slice(&features[i as usize * dim..][..dim]);
+                    d[dim..].fill(0.0);
+                }
+            });
         self.cells.clear();
         for (pos, &(c, _)) in self.order.iter().enumerate() {
             if self.cells.last().is_none_or(|&(last, _)| last != c) {
@@ -138,10 +144,11 @@ impl Dbscan {
         resize_with(&mut self.sorted_labels, n, || AtomicI32::new(NOISE));
     }
 
-    /// For every cell, the (at most nine) runs of sorted positions that hold every point of the
-    /// 27 cells around it. Cells with the same first two coordinates are contiguous in sorted
-    /// order, and each of the nine offsets maps the sorted cells to increasing keys, so one
-    /// forward sweep per offset finds all bounds (after one binary search per chunk).
+    /// For every cell, the (at most (2·REACH + 1)²) runs of sorted positions that hold every
+    /// point of the (2·REACH + 1)³ cells around it. Cells with the same first two coordinates
+    /// are contiguous in sorted order, and each column offset maps the sorted cells to
+    /// increasing keys, so one forward sweep per offset finds all bounds (after one binary
+    /// search per chunk).
     fn find_runs(&mut self) {
         const CHUNK: usize = 512;
         let cells = &self.cells[..self.cells.len() - 1];
@@ -151,17 +158,13 @@ impl Dbscan {
             .par_extend(cells.par_chunks(CHUNK).flat_map_iter(|chunk| {
                 let mut out = vec![Runs::default(); chunk.len()];
                 // The point's own column first: core counting usually stops inside it.
-                for (dx, dy) in [
-                    (0, 0),
-                    (-1, -1),
-                    (-1, 0),
-                    (-1, 1),
-                    (0, -1),
-                    (0, 1),
-                    (1, -1),
-                    (1, 0),
-                    (1, 1),
-                ] {
+                let r = REACH as i64;
+                let columns = std::iter::once((0, 0)).chain(
+                    (-r..=r)
+                        .flat_map(|dx| (-r..=r).map(move |dy| (dx, dy)))
+                        .filter(|&d| d != (0, 0)),
+                );
+                for (dx, dy) in columns {
                     {
                         let key = |c: &[i64; 3], dz: i64| {
                             [
@@ -170,11 +173,11 @@ impl Dbscan {
                                 c[2].saturating_add(dz),
                             ]
                         };
-                        let lo0 = key(&chunk[0].0, -1);
+                        let lo0 = key(&chunk[0].0, -r);
                         let mut a = cells.partition_point(|&(k, _)| k < lo0);
                         let mut b = a;
                         for (o, &(c, _)) in out.iter_mut().zip(chunk) {
-                            let (lo, hi) = (key(&c, -1), key(&c, 1));
+                            let (lo, hi) = (key(&c, -r), key(&c, r));
                             while a < cells.len() && cells[a].0 < lo {
                                 a += 1;
                             }
@@ -375,11 +378,25 @@ fn grid_axes(features: &[f32], dim: usize) -> Vec<usize> {
     axes
 }
 
-/// Up to nine runs `[start, end)` of sorted positions.
-#[derive(Clone, Copy, Debug, Default)]
+/// Cells of side eps / REACH: a point's neighbours lie within REACH cells of its own on each
+/// grid axis. With 2, the (5 eps / 2)³ searched hold 58 % of the points that 3 eps-sized cells
+/// per axis hold.
+const REACH: usize = 2;
+
+/// Up to (2·REACH + 1)² runs `[start, end)` of sorted positions.
+#[derive(Clone, Copy, Debug)]
 struct Runs {
     len: u8,
-    runs: [(u32, u32); 9],
+    runs: [(u32, u32); (2 * REACH + 1) * (2 * REACH + 1)],
+}
+
+impl Default for Runs {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            runs: [(0, 0); (2 * REACH + 1) * (2 * REACH + 1)],
+        }
+    }
 }
 
 fn resize_with<T>(v: &mut Vec<T>, n: usize, f: impl FnMut() -> T) {
