@@ -36,6 +36,11 @@ pub struct Args {
     /// they are drawn with the stuff points.
     #[arg(long, default_value_t = 0.0)]
     unknown_share: f64,
+    /// Share of the U points drawn first among the hard ones, in [0, 1]: U targets within one
+    /// feature pixel of a stuff point or 1 m of a known box (where points go to road or to a
+    /// known thing instead of U). Only known labels decide which they are.
+    #[arg(long, default_value_t = 0.0)]
+    hard_unknown_share: f64,
     /// Disable augmentation (rotation, flip, scaling, point dropout).
     #[arg(long)]
     no_augment: bool,
@@ -60,6 +65,14 @@ pub fn run(a: Args) -> osis::Result<()> {
             return Err(osis::Error::InvalidArgument(format!(
                 "--unknown-share must be in [0, 0.5], got {}",
                 a.unknown_share
+            )));
+        },
+        hard_unknown_share: if (0.0..=1.0).contains(&a.hard_unknown_share) {
+            a.hard_unknown_share
+        } else {
+            return Err(osis::Error::InvalidArgument(format!(
+                "--hard-unknown-share must be in [0, 1], got {}",
+                a.hard_unknown_share
             )));
         },
         augment: !a.no_augment,

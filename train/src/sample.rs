@@ -49,6 +49,10 @@ pub struct Sample {
     pub input: Vec<f32>,
     pub points: Vec<[f32; 3]>,
     pub targets: Vec<PointTarget>,
+    /// Per point: a U target beside stuff or a known thing (within one feature pixel of a stuff
+    /// point, or HARD_MARGIN of a known box), where the closed-set decision goes wrong most: on a
+    /// val split, 19 % of the unknown objects' points went to road and 13 % to known things.
+    pub hard: Vec<bool>,
     pub objects: Vec<Object>,
     pub positives: Vec<Positive>,
     /// Per thing class and feature pixel: true where the pixel is a negative (not positive and
@@ -117,6 +121,52 @@ const MIN_POSITIVE_POINTS: usize = 10;
 const BOX_MARGIN: f32 = 0.5;
 
 /// Build sample `i` of sequence `seq` (with the T − 1 sweeps before it as history).
+/// Margin around a known box within which a U-target point counts as hard (m).
+const HARD_MARGIN: f32 = 1.0;
+
+/// [`Sample::hard`]: only known labels decide (stuff points and known boxes).
+fn hard_unknowns(
+    cfg: &ModelConfig,
+    points: &[[f32; 3]],
+    targets: &[PointTarget],
+    objects: &[Object],
+) -> Vec<bool> {
+    let (h, w) = cfg.feature_hw();
+    let cell = cfg.feature_cell();
+    let pixel = |x: f32, y: f32| -> Option<(usize, usize)> {
+        let c = ((x - cfg.roi.x[0]) / cell).floor();
+        let r = ((y - cfg.roi.y[0]) / cell).floor();
+        (c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h)
+            .then_some((r as usize, c as usize))
+    };
+    let mut near = vec![false; h * w];
+    for (p, t) in points.iter().zip(targets) {
+        if let (PointTarget::Stuff(_), Some((r, c))) = (t, pixel(p[0], p[1])) {
+            for rr in r.saturating_sub(1)..(r + 2).min(h) {
+                for cc in c.saturating_sub(1)..(c + 2).min(w) {
+                    near[rr * w + cc] = true;
+                }
+            }
+        }
+    }
+    points
+        .iter()
+        .zip(targets)
+        .map(|(p, t)| {
+            let beside_stuff = || pixel(p[0], p[1]).is_some_and(|(r, c)| near[r * w + c]);
+            let beside_thing = || {
+                objects.iter().any(|o| {
+                    let (sy, cy) = o.yaw.sin_cos();
+                    let (ex, ey) = (p[0] - o.center[0], p[1] - o.center[1]);
+                    (ex * cy + ey * sy).abs() < 0.5 * o.length + HARD_MARGIN
+                        && (-ex * sy + ey * cy).abs() < 0.5 * o.width + HARD_MARGIN
+                })
+            };
+            *t == PointTarget::Unknown && (beside_stuff() || beside_thing())
+        })
+        .collect()
+}
+
 pub fn build(
     cfg: &ModelConfig,
     ds: &Dataset,
@@ -204,6 +254,7 @@ pub fn build(
         points.push(*p);
         targets.push(target);
     }
+    let hard = hard_unknowns(cfg, &points, &targets, &objects);
     // Detection targets on the feature grid.
     let mut seen = vec![0usize; objects.len()];
     for t in &targets {
@@ -276,8 +327,44 @@ pub fn build(
         input,
         points,
         targets,
+        hard,
         objects,
         positives,
         negatives,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hard_unknowns_are_the_u_points_beside_stuff_or_a_known_box() {
+        let cfg = ModelConfig::tiny(); // 32 × 32 m from −16, 2 m feature pixels
+        let car = Object {
+            class: 0,
+            center: [8.0, 8.0],
+            length: 4.0,
+            width: 2.0,
+            yaw: 0.0,
+        };
+        let points = [
+            [-9.0, -9.0, -1.5], // road
+            [-8.2, -9.5, -1.2], // U, one pixel over from the road point
+            [0.0, 0.0, 0.0],    // U, far from both
+            [10.6, 8.0, 0.0],   // U, 0.6 m past the box's end
+            [13.0, 8.0, 0.0],   // U, 3 m past it
+            [8.0, 8.0, 0.0],    // the car itself
+        ];
+        let targets = [
+            PointTarget::Stuff(0),
+            PointTarget::Unknown,
+            PointTarget::Unknown,
+            PointTarget::Unknown,
+            PointTarget::Unknown,
+            PointTarget::Thing(0),
+        ];
+        let hard = hard_unknowns(&cfg, &points, &targets, &[car]);
+        assert_eq!(hard, [false, true, false, true, false, false]);
+    }
 }

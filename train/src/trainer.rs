@@ -62,6 +62,8 @@ pub struct TrainOptions {
     /// Share of that budget kept for points whose target is U (unknown objects and other
     /// background are a few per cent of a sweep); 0: they share the rest with stuff.
     pub unknown_share: f64,
+    /// Share of the U points drawn first among the hard ones ([`crate::sample::Sample::hard`]).
+    pub hard_unknown_share: f64,
     pub augment: bool,
     /// Only use these (sequence, sweep) samples (tests: one sweep).
     pub only: Option<(String, usize)>,
@@ -143,13 +145,22 @@ fn trilinear(cfg: &ModelConfig, pts: &[[f32; 3]]) -> Vec<(Vec<u32>, Vec<f32>)> {
 }
 
 /// The loss terms of sample `b` of a batch's network output.
+/// How many points of a sample the embedding losses see, and which.
+#[derive(Clone, Copy, Debug)]
+pub struct PointBudget {
+    pub max_points: usize,
+    /// Share kept for U targets (see [`TrainOptions::unknown_share`]).
+    pub unknown_share: f64,
+    /// Share of those drawn first among the hard U targets.
+    pub hard_unknown_share: f64,
+}
+
 pub fn sample_loss(
     cfg: &ModelConfig,
     out: &NetworkOutput,
     b: usize,
     s: &Sample,
-    max_points: usize,
-    unknown_share: f64,
+    budget: &PointBudget,
     rng: &mut SplitMix64,
 ) -> Result<(Tensor, Terms)> {
     let (h, w) = cfg.feature_hw();
@@ -221,15 +232,23 @@ pub fn sample_loss(
             v.swap(i, rng.below(i + 1));
         }
     }
+    let max_points = budget.max_points;
     things.truncate(max_points / 2);
-    if unknown_share > 0.0 {
-        // Unknown-target points first, up to their share; stuff fills what is left.
+    if budget.unknown_share > 0.0 {
+        // Unknown-target points first, up to their share (the hard ones first, up to theirs);
+        // stuff fills what is left.
         let reserved =
-            ((max_points as f64 * unknown_share) as usize).min(max_points - things.len());
-        let (mut unknown, stuff): (Vec<usize>, Vec<usize>) = others
+            ((max_points as f64 * budget.unknown_share) as usize).min(max_points - things.len());
+        let (unknown, stuff): (Vec<usize>, Vec<usize>) = others
             .into_iter()
             .partition(|&i| s.targets[i] == PointTarget::Unknown);
-        unknown.truncate(reserved);
+        let (hard, easy): (Vec<usize>, Vec<usize>) = unknown.into_iter().partition(|&i| s.hard[i]);
+        let first = ((reserved as f64 * budget.hard_unknown_share) as usize).min(hard.len());
+        let unknown: Vec<usize> = hard[..first]
+            .iter()
+            .chain(easy.iter().chain(&hard[first..]).take(reserved - first))
+            .copied()
+            .collect();
         let rest = max_points - things.len() - unknown.len();
         others = unknown
             .into_iter()
@@ -457,6 +476,11 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
     let started = Instant::now();
     let mut report = TrainReport::default();
     let mut history: Vec<Terms> = Vec::new();
+    let budget = PointBudget {
+        max_points: o.max_points,
+        unknown_share: o.unknown_share,
+        hard_unknown_share: o.hard_unknown_share,
+    };
     for step in start_step..o.iterations {
         let decay = if step >= o.iterations / 2 { 0.1 } else { 1.0 };
         opt.set_learning_rate(o.lr * decay);
@@ -493,7 +517,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
         let mut total: Option<Tensor> = None;
         let mut terms = Terms::default();
         for (b, s) in samples.iter().enumerate() {
-            let (l, tm) = sample_loss(&cfg, &out, b, s, o.max_points, o.unknown_share, &mut rng)?;
+            let (l, tm) = sample_loss(&cfg, &out, b, s, &budget, &mut rng)?;
             total = Some(match total {
                 Some(a) => (a + l).map_err(t)?,
                 None => l,
@@ -555,7 +579,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
                     "command": o.command, "data": o.data.display().to_string(), "samples": items.len(),
                     "iterations": o.iterations, "batch": o.batch, "lr": o.lr, "seed": o.seed,
                     "steps_done": step + 1, "seconds_this_run": secs,
-                    "unknown_share": o.unknown_share, "data_spec": data_spec,
+                    "unknown_share": o.unknown_share, "hard_unknown_share": o.hard_unknown_share, "data_spec": data_spec,
                     "resumed_from": resumed_from,
                     "final_losses": Terms::NAMES.iter().zip(terms.values()).map(|(k, v)| (k.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
                 }).to_string()),

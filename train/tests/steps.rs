@@ -31,6 +31,7 @@ fn options(data: PathBuf, out: PathBuf, iterations: usize) -> TrainOptions {
         checkpoint_every: 5,
         resume: None,
         unknown_share: 0.0,
+        hard_unknown_share: 0.0,
         max_points: 1500,
         augment: false,
         only: Some(("00".into(), 2)),
