@@ -329,34 +329,50 @@ unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
             }
         }
     }
-    let zero = _mm256_setzero_ps();
     // Lanes of the last vector that hold pixels of this tile.
     let tail = e.pixels - (V - 1) * LANES;
-    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(tail as i32), lanes);
     for j in 0..NJ.min(e.channels) {
         let b = _mm256_broadcast_ss(&*e.bias.add(j));
         for i in 0..V {
-            let at = j * e.stride + i * LANES;
-            let full = i + 1 < V || tail == LANES;
-            let mut y = _mm256_add_ps(acc[j][i], b);
-            if !e.residual.is_null() {
-                let r = if full {
-                    _mm256_loadu_ps(e.residual.add(at))
-                } else {
-                    _mm256_maskload_ps(e.residual.add(at), mask)
-                };
-                y = _mm256_add_ps(y, r);
-            }
-            if e.relu {
-                y = _mm256_max_ps(y, zero);
-            }
-            if full {
-                _mm256_storeu_ps(e.out.add(at), y);
-            } else {
-                _mm256_maskstore_ps(e.out.add(at), mask, y);
-            }
+            let count = if i + 1 < V { LANES } else { tail };
+            finish8(
+                _mm256_add_ps(acc[j][i], b),
+                &e,
+                j * e.stride + i * LANES,
+                count,
+            );
         }
+    }
+}
+
+/// Store the first `count` lanes of `y` at `e.out + at`, after adding the residual there (if
+/// the epilogue has one) and the ReLU (if it asks for one).
+///
+/// # Safety
+/// `e.out` (and `e.residual`) must hold `count` floats at `at`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn finish8(mut y: std::arch::x86_64::__m256, e: &Epilogue, at: usize, count: usize) {
+    use std::arch::x86_64::*;
+    let full = count == LANES;
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(count as i32), lanes);
+    if !e.residual.is_null() {
+        let r = if full {
+            _mm256_loadu_ps(e.residual.add(at))
+        } else {
+            _mm256_maskload_ps(e.residual.add(at), mask)
+        };
+        y = _mm256_add_ps(y, r);
+    }
+    if e.relu {
+        y = _mm256_max_ps(y, _mm256_setzero_ps());
+    }
+    if full {
+        _mm256_storeu_ps(e.out.add(at), y);
+    } else {
+        _mm256_maskstore_ps(e.out.add(at), mask, y);
     }
 }
 

@@ -19,6 +19,8 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use super::finish8;
 use super::{prepare, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
 
 /// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][cout / 6][cin][6]` (zero-padded
@@ -232,29 +234,17 @@ unsafe fn products(
 ) {
     let mut t0 = 0;
     while t0 < tp {
-        if tp - t0 >= 2 * LANES {
-            for cb in 0..blocks {
-                product_tile::<2>(
-                    u.add(cb * cin * NJ),
-                    v.add(t0),
-                    cin,
-                    tp,
-                    m.add(cb * NJ * tp + t0),
-                );
-            }
-            t0 += 2 * LANES;
+        type Tile = unsafe fn(*const f32, *const f32, usize, usize, *mut f32);
+        let (tile, width): (Tile, usize) = if tp - t0 >= 2 * LANES {
+            (product_tile::<2>, 2 * LANES)
         } else {
-            for cb in 0..blocks {
-                product_tile::<1>(
-                    u.add(cb * cin * NJ),
-                    v.add(t0),
-                    cin,
-                    tp,
-                    m.add(cb * NJ * tp + t0),
-                );
-            }
-            t0 += LANES;
+            (product_tile::<1>, LANES)
+        };
+        for cb in 0..blocks {
+            let (wu, out) = (u.add(cb * cin * NJ), m.add(cb * NJ * tp + t0));
+            tile(wu, v.add(t0), cin, tp, out);
         }
+        t0 += width;
     }
 }
 
@@ -315,7 +305,6 @@ unsafe fn output_transform(
     use std::arch::x86_64::*;
     let w = e.pixels;
     let zero = _mm256_setzero_ps();
-    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     for co in 0..e.channels {
         let bias = _mm256_broadcast_ss(&*e.bias.add(co));
         for tv in (0..tw).step_by(LANES) {
@@ -343,31 +332,13 @@ unsafe fn output_transform(
                     _mm256_permute2f128_ps(lo, hi, 0x20),
                     _mm256_permute2f128_ps(lo, hi, 0x31),
                 ];
-                for (k, mut out) in halves.into_iter().enumerate() {
+                for (k, out) in halves.into_iter().enumerate() {
                     let first = k * LANES;
                     if first >= valid {
                         break;
                     }
-                    let count = (valid - first).min(LANES);
-                    let offset = co * e.stride + y * w + x0 + first;
-                    let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(count as i32), lanes);
-                    let full = count == LANES;
-                    if !e.residual.is_null() {
-                        let r = if full {
-                            _mm256_loadu_ps(e.residual.add(offset))
-                        } else {
-                            _mm256_maskload_ps(e.residual.add(offset), mask)
-                        };
-                        out = _mm256_add_ps(out, r);
-                    }
-                    if e.relu {
-                        out = _mm256_max_ps(out, zero);
-                    }
-                    if full {
-                        _mm256_storeu_ps(e.out.add(offset), out);
-                    } else {
-                        _mm256_maskstore_ps(e.out.add(offset), mask, out);
-                    }
+                    let at = co * e.stride + y * w + x0 + first;
+                    finish8(out, &e, at, (valid - first).min(LANES));
                 }
             }
         }
