@@ -46,6 +46,17 @@ pub struct Args {
     no_augment: bool,
 }
 
+/// A share option's value, if it lies in [0, max].
+fn share(flag: &str, v: f64, max: f64) -> osis::Result<f64> {
+    if (0.0..=max).contains(&v) {
+        Ok(v)
+    } else {
+        Err(osis::Error::InvalidArgument(format!(
+            "{flag} must be in [0, {max}], got {v}"
+        )))
+    }
+}
+
 pub fn run(a: Args) -> osis::Result<()> {
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let o = TrainOptions {
@@ -59,22 +70,8 @@ pub fn run(a: Args) -> osis::Result<()> {
         checkpoint_every: a.checkpoint_every,
         resume: a.resume,
         max_points: a.max_points,
-        unknown_share: if (0.0..=0.5).contains(&a.unknown_share) {
-            a.unknown_share
-        } else {
-            return Err(osis::Error::InvalidArgument(format!(
-                "--unknown-share must be in [0, 0.5], got {}",
-                a.unknown_share
-            )));
-        },
-        hard_unknown_share: if (0.0..=1.0).contains(&a.hard_unknown_share) {
-            a.hard_unknown_share
-        } else {
-            return Err(osis::Error::InvalidArgument(format!(
-                "--hard-unknown-share must be in [0, 1], got {}",
-                a.hard_unknown_share
-            )));
-        },
+        unknown_share: share("--unknown-share", a.unknown_share, 0.5)?,
+        hard_unknown_share: share("--hard-unknown-share", a.hard_unknown_share, 1.0)?,
         augment: !a.no_augment,
         only: None,
         quiet: false,
