@@ -178,6 +178,11 @@ fn aliased(floats: usize) -> bool {
     floats % 1024 == 0
 }
 
+/// Floats per prepared plane of `floats` values: aliased ones get 64 bytes of slack.
+fn plane_len(floats: usize) -> usize {
+    floats + if aliased(floats) { 16 } else { 0 }
+}
+
 impl Prep {
     fn new(shape: &ConvShape, h: usize, w: usize, ho: usize, wo: usize) -> Self {
         let (k, s) = (shape.kernel, shape.stride);
@@ -189,7 +194,7 @@ impl Prep {
         };
         // Aliased planes get 64 bytes of slack, and such an input is copied rather than read
         // in place.
-        let plane = rows * wq + if aliased(rows * wq) { 16 } else { 0 };
+        let plane = plane_len(rows * wq);
         Self {
             wq,
             plane,
@@ -647,12 +652,7 @@ fn direct(
     let band = ((BAND_FLOATS / per_row).saturating_sub(halo) / prep.row_step)
         .clamp(1, ho.div_ceil(8).max(1));
     let rows_b = (band - 1) * prep.row_step + shape.kernel;
-    let plane_b = rows_b * prep.wq
-        + if (rows_b * prep.wq) % 1024 == 0 {
-            16
-        } else {
-            0
-        };
+    let plane_b = plane_len(rows_b * prep.wq);
     let prep_b = Prep {
         plane: plane_b,
         image: cin * phases * plane_b,

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
 use super::finish8;
-use super::{prepare, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
+use super::{plane_len, prepare, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
 
 /// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][cout / 6][cin][6]` (zero-padded
 /// output channels), the layout of the register tile's broadcasts.
@@ -106,7 +106,7 @@ pub(super) fn forward(
     let tp = tw.div_ceil(LANES) * LANES;
     let wq = tp + 1;
     let rows = 2 * th + 2;
-    let plane = rows * wq + if (rows * wq) % 1024 == 0 { 16 } else { 0 };
+    let plane = plane_len(rows * wq);
     let prep = Prep {
         wq,
         plane,
