@@ -453,6 +453,18 @@ fn tile_fn(kernel: usize, stride: usize, vectors: usize) -> TileFn {
     pick!(tile_portable)
 }
 
+/// One call of a layer: `n` images (cin, h, w), NCHW, an optional residual of the output's
+/// shape, and whether the ReLU follows.
+#[derive(Clone, Copy)]
+struct Call<'a> {
+    x: &'a [f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    residual: Option<&'a [f32]>,
+    relu: bool,
+}
+
 /// `out = relu?(conv(x) + bias + residual?)` for a batch of `n` images (cin, h, w), NCHW.
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
@@ -465,61 +477,46 @@ pub fn forward(
     relu: bool,
     out: &mut [f32],
 ) -> Result<()> {
-    let out_len = check(packed, x, n, h, w, residual)?;
-    if out.len() != out_len {
-        bail!("conv output has {} values, expected {out_len}", out.len());
-    }
-    run(
-        packed,
+    let call = Call {
         x,
         n,
         h,
         w,
         residual,
         relu,
-        SyncPtr(out.as_mut_ptr()),
-    );
+    };
+    let out_len = check(packed, call)?;
+    if out.len() != out_len {
+        bail!("conv output has {} values, expected {out_len}", out.len());
+    }
+    run(packed, call, SyncPtr(out.as_mut_ptr()));
     Ok(())
 }
 
 /// [`forward`] into a new buffer, which is not zeroed first: the kernels write every element
 /// (zeroing the outputs of one frame took about 2 ms).
-fn forward_new(
-    packed: &PackedConv,
-    x: &[f32],
-    (n, h, w): (usize, usize, usize),
-    residual: Option<&[f32]>,
-    relu: bool,
-) -> Result<Vec<f32>> {
-    let len = check(packed, x, n, h, w, residual)?;
+fn forward_new(packed: &PackedConv, call: Call) -> Result<Vec<f32>> {
+    let len = check(packed, call)?;
     let mut out: Vec<std::mem::MaybeUninit<f32>> = Vec::with_capacity(len);
     // SAFETY: MaybeUninit elements need no initialisation.
     unsafe { out.set_len(len) };
-    run(
-        packed,
-        x,
-        n,
-        h,
-        w,
-        residual,
-        relu,
-        SyncPtr(out.as_mut_ptr().cast()),
-    );
+    run(packed, call, SyncPtr(out.as_mut_ptr().cast()));
     let mut out = std::mem::ManuallyDrop::new(out);
     // SAFETY: `run` wrote all `len` floats (every output channel, row and column of every
     // image); the allocation is the one `out` owned, with its capacity.
     Ok(unsafe { Vec::from_raw_parts(out.as_mut_ptr().cast(), len, out.capacity()) })
 }
 
-/// The output length of a conv call, after checking the input and residual sizes.
-fn check(
-    packed: &PackedConv,
-    x: &[f32],
-    n: usize,
-    h: usize,
-    w: usize,
-    residual: Option<&[f32]>,
-) -> Result<usize> {
+/// The output length of a call, after checking the input and residual sizes.
+fn check(packed: &PackedConv, call: Call) -> Result<usize> {
+    let Call {
+        x,
+        n,
+        h,
+        w,
+        residual,
+        ..
+    } = call;
     let shape = packed.shape;
     let (ho, wo) = shape.out_hw(h, w)?;
     let (cin, cout) = (shape.cin, shape.cout);
@@ -537,39 +534,27 @@ fn check(
 }
 
 /// Run the layer into `out` (n × cout × ho × wo floats, sizes checked), writing every element.
-#[allow(clippy::too_many_arguments)]
-fn run(
-    packed: &PackedConv,
-    x: &[f32],
-    n: usize,
-    h: usize,
-    w: usize,
-    residual: Option<&[f32]>,
-    relu: bool,
-    out: SyncPtr,
-) {
+fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
     match &packed.winograd {
         Some(wino) => {
             let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
-            winograd::forward(packed, wino, x, n, h, w, residual, relu, out, &mut buf);
+            winograd::forward(packed, wino, call, out, &mut buf);
             SCRATCH.with(|s| *s.borrow_mut() = buf);
         }
-        None => direct(packed, x, n, h, w, residual, relu, out),
+        None => direct(packed, call, out),
     }
 }
 
 /// [`forward`] on the direct kernel, for any supported shape.
-#[allow(clippy::too_many_arguments)]
-fn direct(
-    packed: &PackedConv,
-    x: &[f32],
-    n: usize,
-    h: usize,
-    w: usize,
-    residual: Option<&[f32]>,
-    relu: bool,
-    dst: SyncPtr,
-) {
+fn direct(packed: &PackedConv, call: Call, dst: SyncPtr) {
+    let Call {
+        x,
+        n,
+        h,
+        w,
+        residual,
+        relu,
+    } = call;
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
     // A 1×1 stride-1 layer read in place is one long row per image, so no vector is wasted on
@@ -927,13 +912,15 @@ impl CustomOp2 for ConvOp {
         }
         let packed = PackedConv::new(shape, f32_slice(s2, l2, "conv weight")?, None);
         let (ho, wo) = shape.out_hw(h, w)?;
-        let out = forward_new(
-            &packed,
-            f32_slice(s1, l1, "conv input")?,
-            (n, h, w),
-            None,
-            false,
-        )?;
+        let call = Call {
+            x: f32_slice(s1, l1, "conv input")?,
+            n,
+            h,
+            w,
+            residual: None,
+            relu: false,
+        };
+        let out = forward_new(&packed, call)?;
         Ok((CpuStorage::F32(out), Shape::from((n, shape.cout, ho, wo))))
     }
 
@@ -1113,7 +1100,15 @@ impl FusedConv {
             );
         }
         let (ho, wo) = shape.out_hw(h, w)?;
-        let out = forward_new(&self.packed, x, (n, h, w), None, relu)?;
+        let call = Call {
+            x,
+            n,
+            h,
+            w,
+            residual: None,
+            relu,
+        };
+        let out = forward_new(&self.packed, call)?;
         Tensor::from_vec(out, (n, shape.cout, ho, wo), &candle_core::Device::Cpu)
     }
 
@@ -1174,13 +1169,15 @@ impl Fused<'_> {
             }
             None => None,
         };
-        let out = forward_new(
-            &self.conv.packed,
-            f32_slice(s1, l1, "conv input")?,
-            (n, h, w),
-            r,
-            self.relu,
-        )?;
+        let call = Call {
+            x: f32_slice(s1, l1, "conv input")?,
+            n,
+            h,
+            w,
+            residual: r,
+            relu: self.relu,
+        };
+        let out = forward_new(&self.conv.packed, call)?;
         Ok((CpuStorage::F32(out), out_shape))
     }
 }
@@ -1330,7 +1327,16 @@ mod tests {
             forward(&packed, &flat(&x), n, h, w, Some(&r), true, &mut wino).unwrap();
             let mut want = vec![f32::NAN; wino.len()];
             let out = SyncPtr(want.as_mut_ptr());
-            direct(&packed, &flat(&x), n, h, w, Some(&r), true, out);
+            let xs = flat(&x);
+            let call = Call {
+                x: &xs,
+                n,
+                h,
+                w,
+                residual: Some(&r),
+                relu: true,
+            };
+            direct(&packed, call, out);
             // Both kernels write every output element.
             assert!(wino.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
             let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
 use super::finish8;
-use super::{plane_len, prepare, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
+use super::{plane_len, prepare, Call, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
 
 /// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][cout / 6][cin][6]` (zero-padded
 /// output channels), the layout of the register tile's broadcasts.
@@ -86,19 +86,21 @@ thread_local! {
 }
 
 /// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
-#[allow(clippy::too_many_arguments)]
 pub(super) fn forward(
     packed: &PackedConv,
     wino: &WinogradWeights,
-    x: &[f32],
-    n: usize,
-    h: usize,
-    w: usize,
-    residual: Option<&[f32]>,
-    relu: bool,
+    call: Call,
     dst: SyncPtr,
     scratch: &mut Vec<f32>,
 ) {
+    let Call {
+        x,
+        n,
+        h,
+        w,
+        residual,
+        relu,
+    } = call;
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
