@@ -277,34 +277,28 @@ mod tests {
             prototypes: std::slice::from_ref(&b),
         };
         let pts = [[0.0, 0.0, 0.0]];
+        let run = |u: f32| {
+            let mut r = Vec::new();
+            associate(
+                &pts,
+                &phi,
+                2,
+                &things,
+                std::slice::from_ref(&a),
+                u,
+                4,
+                &mut r,
+            );
+            r
+        };
         // a (stuff) wins over b (thing) and over U = −1.
-        let mut r = Vec::new();
-        associate(
-            &pts,
-            &phi,
-            2,
-            &things,
-            std::slice::from_ref(&a),
-            -1.0,
-            4,
-            &mut r,
-        );
+        let r = run(-1.0);
         assert_eq!(r[0].assignment, Assignment::Stuff(0));
         let e = |s: f32| s.exp();
         let want = e(-1.0) / (e(-1.0) + e(-0.5) + e(-1.0 - 2f32.ln()));
         assert!((r[0].unknown_prob - want).abs() < 1e-6);
         // With U above both, the point is unknown.
-        let mut r = Vec::new();
-        associate(
-            &pts,
-            &phi,
-            2,
-            &things,
-            std::slice::from_ref(&a),
-            -0.1,
-            4,
-            &mut r,
-        );
+        let r = run(-0.1);
         assert_eq!(r[0].assignment, Assignment::Unknown);
     }
 
