@@ -41,6 +41,14 @@ pub struct Args {
     /// known thing instead of U). Only known labels decide which they are.
     #[arg(long, default_value_t = 0.0)]
     hard_unknown_share: f64,
+    /// Repeat-factor sampling (LVIS): sweeps showing a known-thing class present in a share f of
+    /// the sweeps are drawn max(1, sqrt(T / f)) times as often; 0 draws uniformly.
+    #[arg(long, default_value_t = 0.0)]
+    repeat_threshold: f64,
+    /// Detection BCE of the positives averaged per class, then over classes, so that a rare
+    /// class weighs as much as a common one.
+    #[arg(long)]
+    balanced_positives: bool,
     /// Disable augmentation (rotation, flip, scaling, point dropout).
     #[arg(long)]
     no_augment: bool,
@@ -72,6 +80,8 @@ pub fn run(a: Args) -> osis::Result<()> {
         max_points: a.max_points,
         unknown_share: share("--unknown-share", a.unknown_share, 0.5)?,
         hard_unknown_share: share("--hard-unknown-share", a.hard_unknown_share, 1.0)?,
+        repeat_threshold: share("--repeat-threshold", a.repeat_threshold, 1.0)?,
+        balanced_positives: a.balanced_positives,
         augment: !a.no_augment,
         only: None,
         quiet: false,

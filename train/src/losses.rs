@@ -11,14 +11,41 @@ pub fn bce(x: &Tensor, t: &Tensor) -> Result<Tensor> {
     (x.relu()? - (x * t)?)? + softplus
 }
 
-/// Classification with online hard negative mining: mean BCE of the positives plus mean BCE of
-/// the `k` negatives with the highest loss (chosen without gradient; the chosen ones carry it).
-pub fn bce_ohnm(pos_logits: &Tensor, neg_logits: &Tensor, k: usize) -> Result<Tensor> {
+/// Classification with online hard negative mining: BCE of the positives plus mean BCE of the
+/// `k` negatives with the highest loss (chosen without gradient; the chosen ones carry it).
+///
+/// `groups` splits the positives into consecutive runs of these lengths (one per class); the
+/// positive term is the mean over runs of each run's mean, so that a rare class's few positives
+/// weigh as much as a common class's many. One run holding them all is the plain mean.
+pub fn bce_ohnm(
+    pos_logits: &Tensor,
+    groups: &[usize],
+    neg_logits: &Tensor,
+    k: usize,
+) -> Result<Tensor> {
     let zero = Tensor::zeros((), pos_logits.dtype(), pos_logits.device())?;
-    let pos = if pos_logits.elem_count() > 0 {
-        bce(pos_logits, &pos_logits.ones_like()?)?.mean_all()?
-    } else {
+    let p = pos_logits.elem_count();
+    if groups.iter().sum::<usize>() != p {
+        candle_core::bail!("bce_ohnm: groups {groups:?} do not cover the {p} positives");
+    }
+    let runs: Vec<(usize, usize)> = groups
+        .iter()
+        .scan(0, |start, &len| {
+            let r = (*start, len);
+            *start += len;
+            Some(r)
+        })
+        .filter(|&(_, len)| len > 0)
+        .collect();
+    let pos = if runs.is_empty() {
         zero.clone()
+    } else {
+        let all = bce(pos_logits, &pos_logits.ones_like()?)?;
+        let means = runs
+            .iter()
+            .map(|&(start, len)| all.narrow(0, start, len)?.mean_all())
+            .collect::<Result<Vec<_>>>()?;
+        (Tensor::stack(&means, 0)?.sum_all()? / runs.len() as f64)?
     };
     let n = neg_logits.elem_count();
     if n == 0 || k == 0 {
@@ -212,11 +239,34 @@ mod tests {
     }
 
     #[test]
+    fn balanced_positives_weigh_each_class_run_alike() {
+        let dev = Device::Cpu;
+        let pos = Tensor::new(&[-2.0f64, 1.0, 1.0], &dev).unwrap();
+        let neg = Tensor::new(&[-5.0f64], &dev).unwrap();
+        let b = |x: f64| (1.0 + (-x).exp()).ln(); // BCE of a positive
+        let n = (1.0 + (-5.0f64).exp()).ln(); // BCE of the negative
+        let got = |g: &[usize]| {
+            bce_ohnm(&pos, g, &neg, 1)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        assert!((got(&[3]) - ((b(-2.0) + 2.0 * b(1.0)) / 3.0 + n)).abs() < 1e-12);
+        assert!((got(&[1, 2]) - ((b(-2.0) + b(1.0)) / 2.0 + n)).abs() < 1e-12);
+        assert!((got(&[1, 0, 2]) - got(&[1, 2])).abs() < 1e-15);
+        assert!(bce_ohnm(&pos, &[2], &neg, 1).is_err());
+    }
+
+    #[test]
     fn gradients_match_finite_differences() {
         let dev = Device::Cpu;
         // Classification with hard negatives: x holds 3 positives then 7 negatives.
         check(vals(10, 1, 2.0), &[10], |x| {
-            bce_ohnm(&x.narrow(0, 0, 3)?, &x.narrow(0, 3, 7)?, 3)
+            bce_ohnm(&x.narrow(0, 0, 3)?, &[3], &x.narrow(0, 3, 7)?, 3)
+        });
+        // The same with the positives in two classes (1 and 2) and one empty one.
+        check(vals(10, 1, 2.0), &[10], |x| {
+            bce_ohnm(&x.narrow(0, 0, 3)?, &[1, 0, 2], &x.narrow(0, 3, 7)?, 3)
         });
         // IoU loss: predictions near their targets so that boxes overlap.
         let target =

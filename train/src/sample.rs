@@ -334,6 +334,48 @@ pub fn build(
     })
 }
 
+/// Which known-thing classes have a box centred in the region of sweep `i` (read from its box
+/// file only: cheap enough to survey a whole split before training).
+pub fn thing_presence(cfg: &ModelConfig, ds: &Dataset, seq: &str, i: usize) -> Result<Vec<bool>> {
+    let boxes = osis::dataset::read_boxes(ds.boxes_path(seq, i))?;
+    let mut present = vec![false; cfg.num_things()];
+    for b in boxes {
+        let k = cfg.classes.iter().position(|c| c.label_id == b.label_id);
+        if let Some(k) = k.filter(|&k| cfg.classes[k].kind == ClassKind::Thing) {
+            present[k] |= cfg.roi.contains(b.center);
+        }
+    }
+    Ok(present)
+}
+
+/// Repeat-factor sampling (Gupta et al., LVIS, 2019): class c, present in a share f_c of the
+/// sweeps, gets r_c = max(1, sqrt(threshold / f_c)); a sweep is drawn in proportion to the
+/// largest r_c of the classes it shows (1 when it shows none). `threshold` 0 draws uniformly.
+pub fn repeat_factors(presence: &[Vec<bool>], threshold: f64) -> Vec<f64> {
+    let n = presence.len().max(1) as f64;
+    let classes = presence.first().map_or(0, |p| p.len());
+    let r: Vec<f64> = (0..classes)
+        .map(|c| {
+            let f = presence.iter().filter(|p| p[c]).count() as f64 / n;
+            if f > 0.0 {
+                (threshold / f).sqrt().max(1.0)
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    presence
+        .iter()
+        .map(|p| {
+            p.iter()
+                .zip(&r)
+                .filter(|(&on, _)| on)
+                .map(|(_, &rc)| rc)
+                .fold(1.0, f64::max)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -366,5 +408,22 @@ mod tests {
         ];
         let hard = hard_unknowns(&cfg, &points, &targets, &[car]);
         assert_eq!(hard, [false, true, false, true, false, false]);
+    }
+
+    #[test]
+    fn repeat_factors_lift_sweeps_with_a_rare_class() {
+        // Class 0 in every sweep, class 1 in one of four.
+        let presence = vec![
+            vec![true, false],
+            vec![true, true],
+            vec![true, false],
+            vec![true, false],
+        ];
+        let r = repeat_factors(&presence, 1.0);
+        assert_eq!(r, vec![1.0, 2.0, 1.0, 1.0]); // sqrt(1 / 0.25) = 2
+        assert_eq!(repeat_factors(&presence, 0.0), vec![1.0; 4]);
+        // A threshold below every share changes nothing; a sweep with no class stays at 1.
+        assert_eq!(repeat_factors(&presence, 0.2), vec![1.0; 4]);
+        assert_eq!(repeat_factors(&[vec![false, false]], 4.0), vec![1.0]);
     }
 }

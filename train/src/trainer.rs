@@ -64,6 +64,10 @@ pub struct TrainOptions {
     pub unknown_share: f64,
     /// Share of the U points drawn first among the hard ones ([`crate::sample::Sample::hard`]).
     pub hard_unknown_share: f64,
+    /// Repeat-factor sampling threshold ([`sample::repeat_factors`]); 0 draws sweeps uniformly.
+    pub repeat_threshold: f64,
+    /// Average the positives' BCE per class, then over classes, instead of over all positives.
+    pub balanced_positives: bool,
     pub augment: bool,
     /// Only use these (sequence, sweep) samples (tests: one sweep).
     pub only: Option<(String, usize)>,
@@ -161,6 +165,7 @@ pub fn sample_loss(
     b: usize,
     s: &Sample,
     budget: &PointBudget,
+    balanced_positives: bool,
     rng: &mut SplitMix64,
 ) -> Result<(Tensor, Terms)> {
     let (h, w) = cfg.feature_hw();
@@ -190,7 +195,15 @@ pub fn sample_loss(
         .collect();
     let k = (3 * s.positives.len()).max(64);
     let neg_logits = gather(&det, neg_idx)?;
-    let det_cls = losses::bce_ohnm(&pos_logits, &neg_logits, k).map_err(t)?;
+    // The positives are sorted by class.
+    let groups: Vec<usize> = if balanced_positives {
+        (0..nt)
+            .map(|c| s.positives.iter().filter(|p| p.class == c).count())
+            .collect()
+    } else {
+        vec![s.positives.len()]
+    };
+    let det_cls = losses::bce_ohnm(&pos_logits, &groups, &neg_logits, k).map_err(t)?;
     let (det_iou, det_rot) = if s.positives.is_empty() {
         (zero.clone(), zero.clone())
     } else {
@@ -448,6 +461,35 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
     if items.is_empty() {
         return Err(Error::InvalidArgument("no training samples".into()));
     }
+    // With repeat factors, sweeps are drawn in proportion to them (cumulative sums, searched);
+    // without, uniformly (the same draws as runs before the option existed).
+    let cumulative: Option<Vec<f64>> = if o.repeat_threshold > 0.0 {
+        let presence = items
+            .iter()
+            .map(|(s, i)| sample::thing_presence(&cfg, &ds, s, *i))
+            .collect::<Result<Vec<_>>>()?;
+        let factors = sample::repeat_factors(&presence, o.repeat_threshold);
+        Some(
+            factors
+                .iter()
+                .scan(0.0, |acc, f| {
+                    *acc += f;
+                    Some(*acc)
+                })
+                .collect(),
+        )
+    } else {
+        None
+    };
+    let draw = |rng: &mut SplitMix64| -> usize {
+        match &cumulative {
+            Some(c) => {
+                let u = rng.unit() * c[c.len() - 1];
+                c.partition_point(|&x| x <= u).min(items.len() - 1)
+            }
+            None => rng.below(items.len()),
+        }
+    };
     if start_step >= o.iterations {
         return Err(Error::InvalidArgument(format!(
             "the checkpoint is at step {start_step}: --iterations {} leaves nothing to train (it counts from step 0)",
@@ -487,7 +529,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
         let mut rng = SplitMix64::derive(o.seed, &format!("step/{step}"));
         let picks: Vec<(String, usize, u64)> = (0..o.batch)
             .map(|_| {
-                let (s, i) = items[rng.below(items.len())].clone();
+                let (s, i) = items[draw(&mut rng)].clone();
                 (s, i, rng.next_u64())
             })
             .collect();
@@ -517,7 +559,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
         let mut total: Option<Tensor> = None;
         let mut terms = Terms::default();
         for (b, s) in samples.iter().enumerate() {
-            let (l, tm) = sample_loss(&cfg, &out, b, s, &budget, &mut rng)?;
+            let (l, tm) = sample_loss(&cfg, &out, b, s, &budget, o.balanced_positives, &mut rng)?;
             total = Some(match total {
                 Some(a) => (a + l).map_err(t)?,
                 None => l,
@@ -579,7 +621,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
                     "command": o.command, "data": o.data.display().to_string(), "samples": items.len(),
                     "iterations": o.iterations, "batch": o.batch, "lr": o.lr, "seed": o.seed,
                     "steps_done": step + 1, "seconds_this_run": secs,
-                    "unknown_share": o.unknown_share, "hard_unknown_share": o.hard_unknown_share, "data_spec": data_spec,
+                    "unknown_share": o.unknown_share, "hard_unknown_share": o.hard_unknown_share,
+                    "repeat_threshold": o.repeat_threshold, "balanced_positives": o.balanced_positives, "data_spec": data_spec,
                     "resumed_from": resumed_from,
                     "final_losses": Terms::NAMES.iter().zip(terms.values()).map(|(k, v)| (k.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
                 }).to_string()),

@@ -32,6 +32,8 @@ fn options(data: PathBuf, out: PathBuf, iterations: usize) -> TrainOptions {
         resume: None,
         unknown_share: 0.0,
         hard_unknown_share: 0.0,
+        repeat_threshold: 0.0,
+        balanced_positives: false,
         max_points: 1500,
         augment: false,
         only: Some(("00".into(), 2)),
@@ -84,4 +86,21 @@ fn resume_continues_from_the_checkpoint() {
         .map(|l| l.split(',').next().unwrap().parse().unwrap())
         .collect();
     assert_eq!(steps, (0..15).collect::<Vec<_>>());
+}
+
+#[test]
+fn rare_class_options_train_and_are_recorded() {
+    let root = data("rare");
+    let out = root.join("b.safetensors");
+    let mut o = options(root, out.clone(), 4);
+    o.only = None;
+    o.repeat_threshold = 1.0;
+    o.balanced_positives = true;
+    let r = train(&o).unwrap();
+    assert_eq!(r.steps, 4);
+    assert!(r.last.total().is_finite() && r.last.det_cls > 0.0);
+    let w = osis::Weights::from_file(&out).unwrap();
+    let record: serde_json::Value = serde_json::from_str(&w.metadata["osis.training"]).unwrap();
+    assert_eq!(record["repeat_threshold"], 1.0);
+    assert_eq!(record["balanced_positives"], true);
 }
