@@ -13,7 +13,11 @@
 //! pads each point with zeros to whole 8-float blocks, so a distance is a few vector
 //! operations. Work runs per cell on rayon: core flags (each count stops at `min_points`),
 //! core–core unions on a lock-free union-find (the distance is tested first, so only neighbours
-//! touch it), border points. A [`Dbscan`] keeps its buffers from call to call.
+//! touch it), border points. Unions go inside each cell first, then across pairs of cells, and
+//! a pair is skipped when the boxes around the two cells' cores (in all dimensions) lie more
+//! than eps apart, or when each cell's cores are one component and the two are the same one:
+//! on eq. (2)'s features, where objects side by side differ in their embeddings, that halves
+//! the time of the union step. A [`Dbscan`] keeps its buffers from call to call.
 //!
 //! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
 //! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
@@ -31,6 +35,9 @@ pub const MAX_DIM: usize = 32;
 /// Label of a noise point.
 pub const NOISE: i32 = -1;
 
+/// A cell without core points.
+const NO_CORE: u32 = u32::MAX;
+
 /// Floats per point in the sorted copy: the dimension padded with zeros to whole 8-lane
 /// blocks, so that a distance is a few full-width vector operations.
 fn padded(dim: usize) -> usize {
@@ -44,6 +51,24 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
         for k in 0..8 {
             let d = x[k] - y[k];
             acc[k] += d * d;
+        }
+    }
+    acc.iter().sum()
+}
+
+/// Squared distance between two boxes (lo, hi) of padded points: 0 where they overlap, and
+/// never more than the distance of any point of one to any point of the other.
+fn box_gap2(a: (&[f32], &[f32]), b: (&[f32], &[f32])) -> f32 {
+    let mut acc = [0f32; 8];
+    for (((alo, ahi), blo), bhi) in
+        a.0.chunks_exact(8)
+            .zip(a.1.chunks_exact(8))
+            .zip(b.0.chunks_exact(8))
+            .zip(b.1.chunks_exact(8))
+    {
+        for k in 0..8 {
+            let g = (blo[k] - ahi[k]).max(alo[k] - bhi[k]).max(0.0);
+            acc[k] += g * g;
         }
     }
     acc.iter().sum()
@@ -67,6 +92,11 @@ pub struct Dbscan {
     cells: Vec<([i64; 3], u32)>,
     /// Per cell: where its neighbours are.
     runs: Vec<Runs>,
+    /// Per cell: its first core's sorted position (or [`NO_CORE`]), and whether all its cores
+    /// are one component.
+    cell_state: Vec<(u32, bool)>,
+    /// Per cell: the box (lo then hi, padded) around its cores' features.
+    cell_boxes: Vec<f32>,
     core: Vec<AtomicBool>,
     parent: Vec<AtomicU32>,
     /// Per sorted position: the cluster label.
@@ -264,34 +294,137 @@ impl Dbscan {
         }
     }
 
-    fn union_cores(&self, dim: usize, eps2: f32) {
-        (0..self.runs.len()).into_par_iter().for_each(|ci| {
-            let (points, runs) = self.cell(ci);
-            for i in points.filter(|&i| self.core[i].load(Relaxed)) {
-                let p = self.point(dim, i);
-                // A root seen for i: neighbours already under it need no distance. (It may
-                // stop being a root as other threads link; then the test only fails to skip.)
-                let mut root = self.find(i as u32);
-                for &(lo, hi) in runs {
-                    for j in (lo as usize).max(i + 1)..hi as usize {
-                        if !self.core[j].load(Relaxed)
-                            || self.parent[j].load(Relaxed) == root
-                            || sq_dist(p, self.point(dim, j)) > eps2
-                        {
-                            continue;
-                        }
-                        if self.find(j as u32) == root {
-                            // Hang j straight under the root (an ancestor of j is always a
-                            // valid parent), so the next look at it is one load.
-                            self.parent[j].store(root, Relaxed);
-                        } else {
-                            self.union(i as u32, j as u32);
-                            root = self.find(i as u32);
-                        }
+    /// Core–core unions in two passes. First inside each cell; that tells which cells have all
+    /// their cores in one component ("whole"), and the box around each cell's cores in every
+    /// feature dimension. Then across each pair of neighbouring cells, once (the later cell from
+    /// the earlier one): nothing when their boxes lie more than eps apart, or when both are whole
+    /// and already in one component; only the first edge when both are whole. Components only
+    /// ever merge, so a skipped pair never held an edge that mattered.
+    fn union_cores(&mut self, dim: usize, eps2: f32) {
+        let cells = self.runs.len();
+        let stride = padded(dim);
+        let mut state = std::mem::take(&mut self.cell_state);
+        let mut boxes = std::mem::take(&mut self.cell_boxes);
+        boxes.resize(cells * 2 * stride, 0.0);
+        boxes
+            .par_chunks_mut(2 * stride)
+            .enumerate()
+            .map(|(ci, bx)| {
+                let (points, _) = self.cell(ci);
+                let (lo, hi) = bx.split_at_mut(stride);
+                lo.fill(f32::INFINITY);
+                hi.fill(f32::NEG_INFINITY);
+                let mut rep = NO_CORE;
+                for i in points.clone().filter(|&i| self.core[i].load(Relaxed)) {
+                    if rep == NO_CORE {
+                        rep = i as u32;
                     }
+                    let p = self.point(dim, i);
+                    for k in 0..stride {
+                        lo[k] = lo[k].min(p[k]);
+                        hi[k] = hi[k].max(p[k]);
+                    }
+                }
+                // Only this task touches the cell's cores here.
+                for i in points.clone().filter(|&i| self.core[i].load(Relaxed)) {
+                    self.link(dim, eps2, i, i + 1..points.end, false);
+                }
+                let whole = rep != NO_CORE && {
+                    let r = self.find(rep);
+                    points
+                        .clone()
+                        .all(|i| !self.core[i].load(Relaxed) || self.find(i as u32) == r)
+                };
+                (rep, whole)
+            })
+            .collect_into_vec(&mut state);
+        let cell_box = |c: usize| boxes[c * 2 * stride..(c + 1) * 2 * stride].split_at(stride);
+        (0..cells).into_par_iter().for_each(|ci| {
+            let (rep_i, whole_i) = state[ci];
+            if rep_i == NO_CORE {
+                return;
+            }
+            let box_i = cell_box(ci);
+            let (points, runs) = self.cell(ci);
+            for &(lo, hi) in runs {
+                // Later cells only: each pair of cells once, and the own cell is done.
+                let from = (lo as usize).max(points.end);
+                if from >= hi as usize {
+                    continue;
+                }
+                let mut cj = self.cells.partition_point(|c| (c.1 as usize) < from);
+                while (self.cells[cj].1 as usize) < hi as usize {
+                    let (rep_j, whole_j) = state[cj];
+                    let both = whole_i && whole_j;
+                    if rep_j != NO_CORE
+                        && box_gap2(box_i, cell_box(cj)) <= eps2
+                        && !(both && self.find(rep_i) == self.find(rep_j))
+                    {
+                        let others = self.cells[cj].1 as usize..self.cells[cj + 1].1 as usize;
+                        self.link_cells(dim, eps2, points.clone(), others, cell_box(cj), both);
+                    }
+                    cj += 1;
                 }
             }
         });
+        self.cell_state = state;
+        self.cell_boxes = boxes;
+    }
+
+    /// Union the cores of positions `a` with those of `b` (whose cores lie in `b_box`) that lie
+    /// within eps; with `whole` (each side's cores already one component), the first edge is
+    /// enough.
+    fn link_cells(
+        &self,
+        dim: usize,
+        eps2: f32,
+        a: std::ops::Range<usize>,
+        b: std::ops::Range<usize>,
+        b_box: (&[f32], &[f32]),
+        whole: bool,
+    ) {
+        for i in a.filter(|&i| self.core[i].load(Relaxed)) {
+            let p = self.point(dim, i);
+            if box_gap2((p, p), b_box) <= eps2 && self.link(dim, eps2, i, b.clone(), whole) {
+                return;
+            }
+        }
+    }
+
+    /// Union core `i` with the cores of positions `b` within eps. With `first`, stop at the
+    /// first union and say so.
+    fn link(
+        &self,
+        dim: usize,
+        eps2: f32,
+        i: usize,
+        b: std::ops::Range<usize>,
+        first: bool,
+    ) -> bool {
+        let p = self.point(dim, i);
+        // A root seen for i: neighbours already under it need no distance. (It may stop being a
+        // root as other threads link; then the test only fails to skip.)
+        let mut root = self.find(i as u32);
+        for j in b {
+            if !self.core[j].load(Relaxed)
+                || self.parent[j].load(Relaxed) == root
+                || sq_dist(p, self.point(dim, j)) > eps2
+            {
+                continue;
+            }
+            if self.find(j as u32) == root {
+                // Hang j straight under the root (an ancestor of j is always a valid parent),
+                // so the next look at it is one load.
+                self.parent[j].store(root, Relaxed);
+            } else {
+                self.union(i as u32, j as u32);
+                if first {
+                    return true;
+                }
+                root = self.find(i as u32);
+            }
+        }
+        false
     }
 
     /// Label the core points: components numbered by their lowest original index.
@@ -522,6 +655,38 @@ mod tests {
                 got.contains(&NOISE) && got.iter().any(|&l| l > 0),
                 "dim {dim}: degenerate case"
             );
+        }
+    }
+
+    #[test]
+    fn objects_sharing_space_but_not_embedding_stay_apart() {
+        // Eq. (2)-like features: three objects fill the same 1 m cube in xyz (dense: every
+        // 3-D cell holds all three) and differ only in their 8 embedding dimensions, plus a
+        // sparse chain that links two cells' worth of points across the cube. Exercises the
+        // cell boxes, the "whole cell" shortcut and cells that hold several components.
+        let mut seed = 7;
+        let dim = 11;
+        let mut f = Vec::new();
+        for i in 0..3000 {
+            let object = i % 3;
+            for _ in 0..3 {
+                f.push(lcg(&mut seed));
+            }
+            for k in 0..8 {
+                let centre = if k == object { 1.5 } else { 0.0 };
+                f.push(centre + 0.05 * lcg(&mut seed));
+            }
+        }
+        for i in 0..40 {
+            f.extend([0.05 * i as f32, 0.5, 0.5]);
+            f.extend([0.75; 8]);
+        }
+        for (eps, minp) in [(0.2, 4), (0.12, 6), (0.08, 3)] {
+            let got = dbscan(&f, dim, eps, minp).unwrap();
+            let want = reference(&f, dim, eps, minp);
+            assert_eq!(got, want, "eps {eps}, min_points {minp}");
+            let clusters = want.iter().copied().max().unwrap() + 1;
+            assert!(clusters >= 3, "eps {eps}: {clusters} clusters");
         }
     }
 
