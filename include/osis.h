@@ -120,7 +120,8 @@ typedef struct {
    */
   size_t struct_size;
   /**
-   * τ: anchors scoring below it are dropped, in [0, 1].
+   * τ: anchors scoring below it are dropped, in [0, 1]. Set, it applies to every class (the
+   * model's per-class thresholds, if it has any, are replaced).
    */
   float score_threshold;
   /**

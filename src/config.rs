@@ -70,6 +70,11 @@ pub struct BackboneConfig {
 pub struct InferenceConfig {
     /// τ: anchors with a score below this are dropped.
     pub score_threshold: f32,
+    /// Per known-thing class (in class-list order), a τ that replaces `score_threshold` for
+    /// that class's anchors; empty: `score_threshold` for every class. `osis tune` picks them
+    /// on a validation split: a rare class's scores run lower than a common one's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub class_score_thresholds: Vec<f32>,
     /// At most this many anchors (highest scores first) enter NMS.
     pub max_anchors: usize,
     /// Class-agnostic NMS: an anchor whose rotated BEV box overlaps a kept one by more than this IoU is dropped.
@@ -87,12 +92,52 @@ pub struct InferenceConfig {
 }
 
 impl InferenceConfig {
+    /// τ of each of `things` thing classes.
+    pub fn thresholds(&self, things: usize) -> Vec<f32> {
+        (0..things)
+            .map(|c| {
+                self.class_score_thresholds
+                    .get(c)
+                    .copied()
+                    .unwrap_or(self.score_threshold)
+            })
+            .collect()
+    }
+
+    /// One τ for every class (a caller's override replaces the per-class ones too).
+    pub fn set_score_threshold(&mut self, tau: f32) {
+        self.score_threshold = tau;
+        self.class_score_thresholds.clear();
+    }
+
+    /// [`Self::validate`], and per-class thresholds (if any) for exactly `things` classes.
+    pub fn validate_for(&self, things: usize) -> Result<()> {
+        self.validate()?;
+        let n = self.class_score_thresholds.len();
+        if n != 0 && n != things {
+            return Err(Error::InvalidArgument(format!(
+                "class_score_thresholds has {n} values; the model has {things} thing classes"
+            )));
+        }
+        Ok(())
+    }
+
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::InvalidArgument(m));
         if !(0.0..=1.0).contains(&self.score_threshold) {
             return bad(format!(
                 "score_threshold must be in [0, 1], got {}",
                 self.score_threshold
+            ));
+        }
+        if let Some((c, t)) = self
+            .class_score_thresholds
+            .iter()
+            .enumerate()
+            .find(|(_, t)| !(0.0..=1.0).contains(*t))
+        {
+            return bad(format!(
+                "class_score_thresholds[{c}] must be in [0, 1], got {t}"
             ));
         }
         if self.max_anchors == 0 {
@@ -200,6 +245,7 @@ impl ModelConfig {
             classes: Self::paper_classes(),
             unknown_label_id: 255,
             inference: InferenceConfig {
+                class_score_thresholds: Vec::new(),
                 score_threshold: 0.5,
                 max_anchors: 1000,
                 nms_iou_threshold: 0.1,
@@ -240,6 +286,7 @@ impl ModelConfig {
             classes: Self::paper_classes(),
             unknown_label_id: 255,
             inference: InferenceConfig {
+                class_score_thresholds: Vec::new(),
                 score_threshold: 0.5,
                 max_anchors: 500,
                 nms_iou_threshold: 0.1,
@@ -276,6 +323,7 @@ impl ModelConfig {
             classes: Self::paper_classes(),
             unknown_label_id: 255,
             inference: InferenceConfig {
+                class_score_thresholds: Vec::new(),
                 score_threshold: 0.5,
                 max_anchors: 200,
                 nms_iou_threshold: 0.1,
@@ -373,7 +421,7 @@ impl ModelConfig {
             return bad("label ids must fit in 16 bits (SemanticKITTI label files)".into());
         }
         self.inference
-            .validate()
+            .validate_for(self.num_things())
             .map_err(|e| Error::BadConfig(format!("inference defaults: {e}")))
     }
 
@@ -464,5 +512,30 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("known presets"));
+    }
+
+    #[test]
+    fn per_class_thresholds_replace_tau_and_are_checked() {
+        let mut c = ModelConfig::default_preset();
+        let things = c.num_things();
+        assert_eq!(c.inference.thresholds(things), vec![0.5; things]);
+        // Files written before the field existed have none: τ for every class.
+        let old = c.to_json();
+        assert!(!old.contains("class_score_thresholds"));
+        c.inference.class_score_thresholds = vec![0.9, 0.8, 0.3];
+        assert_eq!(c.inference.thresholds(3), vec![0.9, 0.8, 0.3]);
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        c.inference.class_score_thresholds = vec![0.9, 0.8];
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("2 values") && e.contains("3 thing classes"),
+            "{e}"
+        );
+        c.inference.class_score_thresholds = vec![0.9, 1.5, 0.3];
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("class_score_thresholds[1]"), "{e}");
+        // One τ set by a caller replaces the per-class ones.
+        c.inference.set_score_threshold(0.7);
+        assert_eq!(c.inference.thresholds(3), vec![0.7; 3]);
     }
 }

@@ -48,25 +48,29 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// All anchors with score ≥ `tau`, best first, at most `max_anchors` of them.
+/// All anchors of class c with score ≥ `taus[c]`, best first, at most `max_anchors` of them.
 /// `det` is the detection map (7·things, h, w) in row-major order.
-pub fn anchors(cfg: &ModelConfig, det: &[f32], tau: f32, max_anchors: usize) -> Vec<Anchor> {
+pub fn anchors(cfg: &ModelConfig, det: &[f32], taus: &[f32], max_anchors: usize) -> Vec<Anchor> {
     let (h, w) = cfg.feature_hw();
     let hw = h * w;
     let cell = cfg.feature_cell();
     let things = cfg.num_things();
     debug_assert_eq!(det.len(), DET_OUTPUTS * things * hw);
-    // logit threshold, so that sigmoid is only evaluated for the survivors
-    let logit_tau = if tau <= 0.0 {
-        f32::NEG_INFINITY
-    } else if tau >= 1.0 {
-        f32::INFINITY
-    } else {
-        (tau / (1.0 - tau)).ln()
+    assert_eq!(taus.len(), things, "one threshold per thing class");
+    // logit thresholds, so that sigmoid is only evaluated for the survivors
+    let logit = |tau: f32| {
+        if tau <= 0.0 {
+            f32::NEG_INFINITY
+        } else if tau >= 1.0 {
+            f32::INFINITY
+        } else {
+            (tau / (1.0 - tau)).ln()
+        }
     };
     let mut out: Vec<Anchor> = (0..things)
         .into_par_iter()
         .flat_map_iter(|class| {
+            let logit_tau = logit(taus[class]);
             let ch = move |j: usize| &det[(class * DET_OUTPUTS + j) * hw..][..hw];
             let alpha = ch(0);
             (0..hw).filter_map(move |pix| {
@@ -333,8 +337,17 @@ mod tests {
         let theta = 0.3f32;
         set(&mut det, 5, (2.0 * theta).sin());
         set(&mut det, 6, (2.0 * theta).cos());
-        let a = anchors(&cfg, &det, 0.5, 10);
+        let things = cfg.num_things();
+        let a = anchors(&cfg, &det, &vec![0.5; things], 10);
         assert_eq!(a.len(), 1);
+        // A per-class τ above the anchor's score (sigmoid(2) ≈ 0.88) drops it; another class's
+        // does not.
+        let mut taus = vec![0.5; things];
+        taus[class] = 0.9;
+        assert!(anchors(&cfg, &det, &taus, 10).is_empty());
+        taus[class] = 0.85;
+        taus[0] = 0.99;
+        assert_eq!(anchors(&cfg, &det, &taus, 10).len(), 1);
         let a = &a[0];
         let cell = cfg.feature_cell();
         assert_eq!(a.class, 1);

@@ -178,7 +178,7 @@ impl Session {
 
     /// Replace the inference parameters (τ, NMS, k, β, DBSCAN); checked first, unchanged on error.
     pub fn set_inference(&mut self, inference: InferenceConfig) -> Result<()> {
-        inference.validate()?;
+        inference.validate_for(self.model.config.num_things())?;
         self.inference = inference;
         Ok(())
     }
@@ -272,7 +272,12 @@ impl Session {
         // 3. Decode: anchors → NMS → thing prototypes; stuff prototypes; point embeddings.
         let f = cfg.embedding_dim;
         let (h, w) = cfg.feature_hw();
-        let candidates = decode::anchors(cfg, &raw.detection, inf.score_threshold, inf.max_anchors);
+        let candidates = decode::anchors(
+            cfg,
+            &raw.detection,
+            &inf.thresholds(cfg.num_things()),
+            inf.max_anchors,
+        );
         let num_anchors = candidates.len();
         let anchors = decode::nms(candidates, inf.nms_iou_threshold);
         decode::to_hwc(&raw.thing, f + 1, h * w, &mut self.frame.thing_hwc);

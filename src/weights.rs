@@ -184,7 +184,15 @@ impl Weights {
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let named: BTreeMap<&String, &Tensor> = self.tensors.iter().collect();
         let mut header = serde_json::Map::new();
-        let meta: BTreeMap<&String, &String> = self.metadata.iter().collect();
+        // `config` is the model's config, whatever the metadata map holds under its key.
+        let config = self.config.to_json();
+        let mut meta: BTreeMap<&str, &str> = self
+            .metadata
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_str()))
+            .collect();
+        meta.insert(KEY_CONFIG, &config);
+        meta.insert(KEY_FORMAT_VERSION, FORMAT_VERSION);
         header.insert("__metadata__".into(), serde_json::json!(meta));
         let mut data = Vec::new();
         for (name, t) in &named {

@@ -49,7 +49,26 @@ fn rewrite(
     let mut w = Weights::random(cfg, 1).unwrap();
     edit_tensors(&mut w.tensors);
     edit_meta(&mut w.metadata);
-    w.to_bytes().unwrap()
+    // Written by the safetensors crate: our writer always stores a valid config and version.
+    let data: Vec<(String, Vec<u8>, Vec<usize>)> = w
+        .tensors
+        .iter()
+        .map(|(name, t)| {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let bytes = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            (name.clone(), bytes, t.dims().to_vec())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = data
+        .iter()
+        .map(|(name, bytes, shape)| {
+            let view =
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+                    .unwrap();
+            (name.clone(), view)
+        })
+        .collect();
+    safetensors::serialize(views, Some(w.metadata)).unwrap()
 }
 
 #[test]
@@ -195,4 +214,22 @@ fn saved_file_loads_back_identically() {
         assert_eq!(a, b, "{name}");
     }
     assert_eq!(std::fs::read(&path).unwrap(), w.to_bytes().unwrap());
+}
+
+#[test]
+fn an_edited_config_is_what_the_file_stores() {
+    let mut w = Weights::random(&ModelConfig::tiny(), 1).unwrap();
+    w.config.inference.class_score_thresholds = vec![0.9, 0.6, 0.2];
+    w.config.inference.beta = 0.25;
+    let path = tmp("edited.safetensors");
+    w.save(&path).unwrap();
+    let back = Weights::from_file(&path).unwrap();
+    assert_eq!(back.config, w.config);
+    assert_eq!(
+        ModelConfig::from_json(&back.metadata[KEY_CONFIG]).unwrap(),
+        w.config
+    );
+    let model = Model::load(&path).unwrap();
+    let session = osis::Session::new(std::sync::Arc::new(model));
+    assert_eq!(session.inference().thresholds(3), vec![0.9, 0.6, 0.2]);
 }

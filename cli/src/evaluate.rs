@@ -84,3 +84,96 @@ pub fn run_eval(args: EvalArgs) -> osis::Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct TuneArgs {
+    /// The weights to tune (left as they are).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Validation splits (repeat the option for several); their PQ is pooled.
+    #[arg(long = "dataset", required = true)]
+    datasets: Vec<PathBuf>,
+    /// The tuned weights: the same tensors, the picked per-class τ in the config, and the
+    /// table behind them in the metadata (`osis.tuning`).
+    #[arg(long)]
+    out: PathBuf,
+    /// The τ values tried, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0.3,0.5,0.7,0.8,0.9,0.95,0.98,0.99,0.995,0.999,0.9995"
+    )]
+    grid: Vec<f32>,
+    /// As for `osis eval`.
+    #[arg(long, default_value_t = 50)]
+    min_points: u64,
+    /// As for `osis eval`.
+    #[arg(long)]
+    range: Option<f32>,
+}
+
+pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
+    let mut weights = osis::Weights::from_file(&args.weights)?;
+    let model = Arc::new(Model::load(&args.weights)?);
+    let datasets = args
+        .datasets
+        .iter()
+        .map(Dataset::open)
+        .collect::<osis::Result<Vec<_>>>()?;
+    let work = std::env::temp_dir().join(format!("osis-tune-{}", std::process::id()));
+    let report = osis_eval::tune::tune_thresholds(
+        model,
+        &datasets,
+        &args.grid,
+        args.min_points,
+        args.range,
+        &work,
+    );
+    // The predictions are scratch; they go whatever the outcome.
+    let _ = std::fs::remove_dir_all(&work);
+    let report = report?;
+    println!(
+        "known-thing PQ (%) at each τ, pooled over {} split(s):",
+        datasets.len()
+    );
+    print!("{:>8}", "τ");
+    for c in &report.classes {
+        print!(" {c:>12}");
+    }
+    println!();
+    for (tau, row) in report.grid.iter().zip(&report.pq) {
+        print!("{tau:>8}");
+        for v in row {
+            print!(" {v:>12.1}");
+        }
+        println!();
+    }
+    for ((c, t), n) in report
+        .classes
+        .iter()
+        .zip(&report.picked)
+        .zip(&report.instances)
+    {
+        println!("{c}: τ = {t} ({n} instances)");
+    }
+    weights.config.inference.class_score_thresholds = report.picked.clone();
+    weights.config.validate()?;
+    let record = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
+        "datasets": args.datasets.iter().map(|d| {
+            // A Sim4D split names its seed and size in its README's first line.
+            let spec = std::fs::read_to_string(d.join("README.md")).ok()
+                .and_then(|r| r.lines().next().map(|l| l.trim_start_matches("# ").to_string()));
+            serde_json::json!({ "path": d.display().to_string(), "spec": spec })
+        }).collect::<Vec<_>>(),
+        "min_points": args.min_points,
+        "range": args.range,
+        "report": report,
+    });
+    weights
+        .metadata
+        .insert("osis.tuning".into(), record.to_string());
+    weights.save(&args.out)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}

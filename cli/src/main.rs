@@ -50,6 +50,9 @@ enum Command {
     Predict(evaluate::PredictArgs),
     /// Score predictions: PQ/RQ/SQ for known things and stuff, UQ/RQ/SQ for unknown instances.
     Eval(evaluate::EvalArgs),
+    /// Pick a detection threshold τ per known-thing class on validation splits, and write the
+    /// weights with them in the config.
+    Tune(evaluate::TuneArgs),
     /// Time every stage on a 120k-point sweep with a full history; prints a table and JSON lines.
     Bench(bench::Args),
 }
@@ -98,6 +101,7 @@ fn run(cli: Cli) -> osis::Result<()> {
         Command::Picture(args) => sim::picture(args),
         Command::Predict(args) => evaluate::run_predict(args),
         Command::Eval(args) => evaluate::run_eval(args),
+        Command::Tune(args) => evaluate::run_tune(args),
         Command::Bench(args) => bench::run(args),
     }
 }

@@ -156,3 +156,80 @@ fn bench_prints_a_table_and_a_json_line() {
     assert_eq!(v["sweeps"], 2);
     assert!(v["points"].as_u64().unwrap() > 15_000);
 }
+
+#[test]
+fn tune_writes_per_class_thresholds_from_the_grid() {
+    let data = tmp("tune-val");
+    ok(&[
+        "sim",
+        "--split",
+        "val",
+        "--seed",
+        "5",
+        "--sequences",
+        "1",
+        "--sweeps",
+        "3",
+        "--sensor",
+        "vlp32",
+        "--out",
+        s(&data),
+    ]);
+    let (w, tuned) = (tmp("tune.safetensors"), tmp("tuned.safetensors"));
+    ok(&["init", "--preset", "tiny", "--seed", "3", "--out", s(&w)]);
+    let out = ok(&[
+        "tune",
+        "--weights",
+        s(&w),
+        "--dataset",
+        s(&data),
+        "--out",
+        s(&tuned),
+        "--grid",
+        "0,1",
+    ]);
+    assert!(
+        out.contains("vehicle") && out.contains("motorbike"),
+        "{out}"
+    );
+    let t = osis::Weights::from_file(&tuned).unwrap();
+    let picked = &t.config.inference.class_score_thresholds;
+    assert_eq!(picked.len(), t.config.num_things());
+    let record: serde_json::Value = serde_json::from_str(&t.metadata["osis.tuning"]).unwrap();
+    // A class with instances takes a τ of the grid; one without keeps the model's τ.
+    let instances = record["report"]["instances"].as_array().unwrap();
+    assert!(
+        instances.iter().any(|n| n.as_u64() > Some(0)),
+        "{instances:?}"
+    );
+    for (&v, n) in picked.iter().zip(instances) {
+        let default = t.config.inference.score_threshold;
+        match n.as_u64() {
+            Some(0) => assert_eq!(v, default),
+            _ => assert!(v == 0.0 || v == 1.0, "{picked:?}"),
+        }
+    }
+    assert_eq!(record["report"]["grid"].as_array().unwrap().len(), 2);
+    // At τ = 1 nothing is detected: no class has a PQ there.
+    assert!(record["report"]["pq"][1]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|v| v.as_f64() == Some(0.0)));
+    // The same tensors: only the config and metadata changed.
+    let before = osis::Weights::from_file(&w).unwrap();
+    assert_eq!(before.tensors.len(), t.tensors.len());
+    let bad = osis(&[
+        "tune",
+        "--weights",
+        s(&w),
+        "--dataset",
+        s(&data),
+        "--out",
+        s(&tuned),
+        "--grid",
+        "0.5,2",
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("τ grid"));
+}

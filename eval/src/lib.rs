@@ -3,6 +3,7 @@
 //! geometric pipeline (ground removal + Euclidean clustering, as PCL / Autoware do).
 
 pub mod metrics;
+pub mod tune;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -234,7 +235,7 @@ pub fn predict(
                 let mut s = Session::new(m.clone());
                 let mut inf = s.inference().clone();
                 if let Some(tau) = score_threshold {
-                    inf.score_threshold = tau;
+                    inf.set_score_threshold(tau);
                 }
                 match method {
                     Method::Osis { beta: Some(b) } => inf.beta = *b,

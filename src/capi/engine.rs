@@ -17,7 +17,8 @@ use crate::error::Error;
 pub struct osis_options {
     /// `sizeof(osis_options)`, set by `osis_options_default`; lets the struct grow compatibly.
     pub struct_size: usize,
-    /// τ: anchors scoring below it are dropped, in [0, 1].
+    /// τ: anchors scoring below it are dropped, in [0, 1]. Set, it applies to every class (the
+    /// model's per-class thresholds, if it has any, are replaced).
     pub score_threshold: f32,
     /// IoU above which NMS drops the weaker of two thing anchors, in [0, 1].
     pub nms_iou_threshold: f32,
@@ -148,7 +149,7 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     // Negative means "default"; NaN is kept, so that validation names the field.
     let real = |v: f32| (v.is_nan() || v >= 0.0).then_some(v);
     if let Some(v) = real(o.score_threshold) {
-        inf.score_threshold = v;
+        inf.set_score_threshold(v);
     }
     if let Some(v) = real(o.nms_iou_threshold) {
         inf.nms_iou_threshold = v;

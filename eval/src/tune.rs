@@ -1,0 +1,110 @@
+//! Per-class detection thresholds picked on validation data: the model runs over every split
+//! at each τ of a grid (one τ for all classes), and each known-thing class takes the τ at
+//! which its PQ, pooled over the splits, is highest. A rare class's scores run lower than a
+//! common class's, so one τ for all is a poor compromise.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use osis::config::ClassKind;
+use osis::dataset::Dataset;
+use osis::{Error, Model, Result};
+use serde::Serialize;
+
+use crate::metrics::Counts;
+use crate::{evaluate, predict, Method};
+
+/// What [`tune_thresholds`] found.
+#[derive(Clone, Debug, Serialize)]
+pub struct TuneReport {
+    /// The thing classes, in the model's order.
+    pub classes: Vec<String>,
+    pub grid: Vec<f32>,
+    /// `pq[g][c]`: class c's PQ (%) at τ = `grid[g]`, pooled over the splits.
+    pub pq: Vec<Vec<f64>>,
+    /// Class c's instances (TP + FN) in the splits; a class with none keeps the model's τ.
+    pub instances: Vec<u64>,
+    /// The τ picked per class.
+    pub picked: Vec<f32>,
+}
+
+/// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`). Each
+/// class takes its best PQ on the grid (the higher τ on a tie); a class absent from every
+/// split keeps the model's τ.
+pub fn tune_thresholds(
+    model: Arc<Model>,
+    datasets: &[Dataset],
+    grid: &[f32],
+    min_points: u64,
+    range: Option<f32>,
+    work: &Path,
+) -> Result<TuneReport> {
+    if grid.is_empty() || grid.iter().any(|t| !(0.0..=1.0).contains(t)) {
+        return Err(Error::InvalidArgument(format!(
+            "the τ grid must be one or more values in [0, 1], got {grid:?}"
+        )));
+    }
+    if datasets.is_empty() {
+        return Err(Error::InvalidArgument(
+            "no validation split to tune on".into(),
+        ));
+    }
+    let cfg = model.config().clone();
+    let things: Vec<_> = cfg
+        .classes
+        .iter()
+        .filter(|c| c.kind == ClassKind::Thing)
+        .collect();
+    let mut pq = Vec::with_capacity(grid.len());
+    let mut instances = vec![0; things.len()];
+    for (g, &tau) in grid.iter().enumerate() {
+        let mut pooled = vec![Counts::default(); things.len()];
+        for (d, ds) in datasets.iter().enumerate() {
+            let out = work.join(format!("tau{g}-split{d}"));
+            predict(
+                ds,
+                Some(model.clone()),
+                &Method::Osis { beta: None },
+                Some(tau),
+                &out,
+            )?;
+            let summary = evaluate(ds, &out, min_points, range)?;
+            for (acc, class) in pooled.iter_mut().zip(&things) {
+                if let Some(r) = summary.classes.iter().find(|r| r.id == class.label_id) {
+                    acc.tp += r.counts.tp;
+                    acc.fp += r.counts.fp;
+                    acc.fn_ += r.counts.fn_;
+                    acc.iou_sum += r.counts.iou_sum;
+                }
+            }
+        }
+        if g == 0 {
+            // TP + FN is the number of ground-truth instances, whatever τ.
+            instances = pooled.iter().map(|c| c.tp + c.fn_).collect();
+        }
+        pq.push(pooled.iter().map(|c| c.panoptic().pq).collect::<Vec<_>>());
+    }
+    let default = cfg.inference.score_threshold;
+    let picked = (0..things.len())
+        .map(|c| {
+            if instances[c] == 0 {
+                return default;
+            }
+            let mut best = 0;
+            for g in 1..grid.len() {
+                let (a, b) = (pq[g][c], pq[best][c]);
+                if a > b || (a == b && grid[g] > grid[best]) {
+                    best = g;
+                }
+            }
+            grid[best]
+        })
+        .collect();
+    Ok(TuneReport {
+        classes: things.iter().map(|c| c.name.clone()).collect(),
+        grid: grid.to_vec(),
+        pq,
+        instances,
+        picked,
+    })
+}
