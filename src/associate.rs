@@ -73,9 +73,11 @@ struct Candidates {
     origin: [f32; 2],
     cols: usize,
     rows: usize,
-    /// CSR: cell c's anchors are `items[start[c]..start[c + 1]]`.
+    /// CSR: cell c's anchors are `items[start[c]..start[c + 1]]`: its candidates, or, where
+    /// `fixed[c]`, the k nearest of every point in it (ascending).
     start: Vec<u32>,
     items: Vec<u32>,
+    fixed: Vec<bool>,
 }
 
 impl Candidates {
@@ -93,7 +95,7 @@ impl Candidates {
             .expect("fewer than 2^32 anchors build a tree");
         let kk = NonZero::new(k).expect("k >= 1");
         let r = CELL * std::f32::consts::FRAC_1_SQRT_2;
-        let lists: Vec<Vec<u32>> = (0..cols * rows)
+        let lists: Vec<(Vec<u32>, bool)> = (0..cols * rows)
             .into_par_iter()
             .map(|c| {
                 let q = [
@@ -117,12 +119,37 @@ impl Candidates {
                     .map(|h| h.item)
                     .collect();
                 v.sort_unstable();
-                v
+                // The k nearest of the centre, and whether they are the k nearest of every
+                // point of the cell: each of them nearer than each other candidate at all four
+                // corners (a hair outside the cell, against rounding). Where one anchor is
+                // nearer than another is a half-plane, so the corners decide for the square.
+                let d2 = |a: u32, x: [f32; 2]| {
+                    let c = centers[a as usize];
+                    (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2)
+                };
+                let mut by_centre = v.clone();
+                by_centre.sort_by(|&a, &b| d2(a, q).total_cmp(&d2(b, q)).then(a.cmp(&b)));
+                let (set, rest) = by_centre.split_at(k.min(by_centre.len()));
+                let h = 0.5 * CELL + 1e-3;
+                let corners =
+                    [[-h, -h], [-h, h], [h, -h], [h, h]].map(|o| [q[0] + o[0], q[1] + o[1]]);
+                let fixed = set.iter().all(|&a| {
+                    rest.iter()
+                        .all(|&b| corners.iter().all(|&x| d2(a, x) < d2(b, x)))
+                });
+                if fixed {
+                    let mut set = set.to_vec();
+                    set.sort_unstable();
+                    (set, true)
+                } else {
+                    (v, false)
+                }
             })
             .collect();
         let mut start = Vec::with_capacity(lists.len() + 1);
-        let mut items = Vec::with_capacity(lists.iter().map(Vec::len).sum());
-        for l in &lists {
+        let mut items = Vec::with_capacity(lists.iter().map(|l| l.0.len()).sum());
+        let fixed = lists.iter().map(|l| l.1).collect();
+        for (l, _) in &lists {
             start.push(items.len() as u32);
             items.extend_from_slice(l);
         }
@@ -133,6 +160,26 @@ impl Candidates {
             rows,
             start,
             items,
+            fixed,
+        }
+    }
+
+    /// The k anchors nearest to `p`, in ascending index order: the cell's own set where it is
+    /// the same for all of the cell's points, else searched among the cell's candidates.
+    fn nearest<'a>(
+        &'a self,
+        p: &[f32; 3],
+        centers: &[[f32; 2]],
+        k: usize,
+        near: &mut Vec<(f32, u32)>,
+        out: &'a mut Vec<u32>,
+    ) -> &'a [u32] {
+        let c = self.cell_of(p);
+        if self.fixed[c] {
+            self.list(c)
+        } else {
+            self.k_nearest(p, centers, k, near, out);
+            out
         }
     }
 
@@ -145,26 +192,40 @@ impl Candidates {
         near: &mut Vec<(f32, u32)>,
         out: &mut Vec<u32>,
     ) {
+        // The k best so far, best first (by distance, then index): an insertion into a short
+        // sorted list beats a selection over the whole candidate list for small k.
         near.clear();
-        near.extend(self.of(p).iter().map(|&t| {
+        let before = |a: (f32, u32), b: (f32, u32)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
+        for &t in self.of(p) {
             let q = centers[t as usize];
-            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2), t)
-        }));
-        out.clear();
-        let k = k.min(near.len());
-        if k > 0 {
-            near.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            out.extend(near[..k].iter().map(|n| n.1));
-            // Ascending prototype order makes ties resolve the same way every run.
-            out.sort_unstable();
+            let c = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2), t);
+            if near.len() == k {
+                if !before(c, near[k - 1]) {
+                    continue;
+                }
+                near.pop();
+            }
+            let at = near.partition_point(|&n| before(n, c));
+            near.insert(at, c);
         }
+        out.clear();
+        out.extend(near.iter().map(|n| n.1));
+        // Ascending prototype order makes ties resolve the same way every run.
+        out.sort_unstable();
+    }
+
+    fn cell_of(&self, p: &[f32; 3]) -> usize {
+        let cell =
+            |a: usize, n: usize| (((p[a] - self.origin[a]) / CELL).max(0.0) as usize).min(n - 1);
+        cell(1, self.rows) * self.cols + cell(0, self.cols)
+    }
+
+    fn list(&self, c: usize) -> &[u32] {
+        &self.items[self.start[c] as usize..self.start[c + 1] as usize]
     }
 
     fn of(&self, p: &[f32; 3]) -> &[u32] {
-        let cell =
-            |a: usize, n: usize| (((p[a] - self.origin[a]) / CELL).max(0.0) as usize).min(n - 1);
-        let c = cell(1, self.rows) * self.cols + cell(0, self.cols);
-        &self.items[self.start[c] as usize..self.start[c + 1] as usize]
+        self.list(self.cell_of(p))
     }
 }
 
@@ -211,10 +272,7 @@ pub fn associate(
         Work::default,
         |work, (p, phi)| {
             let chosen: &[u32] = match &candidates {
-                Some(c) => {
-                    c.k_nearest(p, things.centers, k, &mut work.near, &mut work.chosen);
-                    &work.chosen
-                }
+                Some(c) => c.nearest(p, things.centers, k, &mut work.near, &mut work.chosen),
                 None => &all,
             };
             work.scores.clear();
@@ -312,9 +370,11 @@ mod tests {
             .collect();
         for k in [1, 4, 7] {
             let c = Candidates::new(&points, &centers, k);
-            let (mut near, mut got) = (Vec::new(), Vec::new());
+            // Both kinds of cell occur: with one set for all their points, and searched.
+            assert!(c.fixed.contains(&true) && c.fixed.contains(&false), "k {k}");
+            let (mut near, mut chosen) = (Vec::new(), Vec::new());
             for p in &points {
-                c.k_nearest(p, &centers, k, &mut near, &mut got);
+                let got = c.nearest(p, &centers, k, &mut near, &mut chosen).to_vec();
                 let mut all: Vec<(f32, u32)> = centers
                     .iter()
                     .enumerate()
