@@ -19,13 +19,29 @@ use crate::{evaluate, predict, Method};
 pub struct TuneReport {
     /// The thing classes, in the model's order.
     pub classes: Vec<String>,
+    #[serde(serialize_with = "shortest")]
     pub grid: Vec<f32>,
     /// `pq[g][c]`: class c's PQ (%) at τ = `grid[g]`, pooled over the splits.
     pub pq: Vec<Vec<f64>>,
     /// Class c's instances (TP + FN) in the splits; a class with none keeps the model's τ.
     pub instances: Vec<u64>,
     /// The τ picked per class.
+    #[serde(serialize_with = "shortest")]
     pub picked: Vec<f32>,
+}
+
+/// f32s as their shortest decimal forms (0.9995, not 0.9994999766349792).
+fn shortest<S: serde::Serializer>(v: &[f32], s: S) -> std::result::Result<S::Ok, S::Error> {
+    use serde::ser::SerializeSeq;
+    let mut seq = s.serialize_seq(Some(v.len()))?;
+    for x in v {
+        let d: f64 = x
+            .to_string()
+            .parse()
+            .expect("a float's decimal form parses");
+        seq.serialize_element(&d)?;
+    }
+    seq.end()
 }
 
 /// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`). Each
