@@ -101,7 +101,7 @@ pub struct TuneArgs {
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "0.3,0.5,0.7,0.8,0.9,0.95,0.98,0.99,0.995,0.999,0.9995"
+        default_value = "0.1,0.2,0.3,0.5,0.7,0.8,0.9,0.95,0.98,0.99,0.995,0.999,0.9995"
     )]
     grid: Vec<f32>,
     /// As for `osis eval`.
