@@ -57,9 +57,11 @@ unsafe fn splat_band(
 
 /// Fill `out` (length [`input_len`]) with the BEV input of up to T sweeps, each given with its
 /// transform into the newest sensor frame, newest first. Missing sweeps leave zero channels.
-/// Work is split by sweep and by bands of grid rows.
+///
+/// Work is split over the pool's P threads without scanning a sweep twice where it can be
+/// helped: thread j splats whole sweeps j, j + P, … of the first ⌊T/P⌋·P, and row band j (of P)
+/// of each sweep left over, so that every thread gets the same number of points.
 pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f32]) {
-    const BANDS: usize = 2;
     let block = cfg.z_bins * cfg.grid_h() * cfg.grid_w();
     assert_eq!(
         out.len(),
@@ -68,7 +70,6 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
     );
     out.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
     let h = cfg.grid_h();
-    let band = h.div_ceil(BANDS);
     #[derive(Clone, Copy)]
     struct Block(*mut f32);
     // SAFETY: tasks write disjoint (sweep, row band) parts of the buffer.
@@ -81,13 +82,15 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
         }
     }
     let base = Block(out.as_mut_ptr());
-    let tasks = sweeps.len().min(cfg.sweeps) * BANDS;
-    (0..tasks).into_par_iter().for_each(|task| {
-        let (t, b) = (task / BANDS, task % BANDS);
+    let t_count = sweeps.len().min(cfg.sweeps);
+    let threads = rayon::current_num_threads().clamp(1, h);
+    let whole = t_count / threads * threads;
+    let band = h.div_ceil(threads);
+    let splat = |t: usize, rows: std::ops::Range<usize>| {
         let (points, to_newest) = sweeps[t];
-        let rows = b * band..((b + 1) * band).min(h);
         let dst = base.at(t * block);
-        // SAFETY: block t, rows of band b only.
+        // SAFETY: block t, and only rows `rows` of it: whole sweeps go to one thread, and the
+        // bands of a shared sweep are disjoint.
         unsafe {
             if to_newest == Pose::IDENTITY {
                 splat_band(cfg, points.iter().copied(), dst, rows);
@@ -98,6 +101,15 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
                 };
                 splat_band(cfg, points.iter().map(apply), dst, rows);
             }
+        }
+    };
+    (0..threads).into_par_iter().for_each(|j| {
+        for t in (j..whole).step_by(threads) {
+            splat(t, 0..h);
+        }
+        let rows = (j * band).min(h)..((j + 1) * band).min(h);
+        for t in whole..t_count {
+            splat(t, rows.clone());
         }
     });
 }
@@ -160,8 +172,9 @@ mod tests {
     }
 
     #[test]
-    fn banded_parallel_splat_matches_a_plain_loop_with_a_moved_sweep() {
-        let cfg = ModelConfig::tiny();
+    fn parallel_splat_matches_a_plain_loop_with_moved_sweeps() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.sweeps = 3;
         let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
         let mut rng = crate::rng::SplitMix64::new(3);
         let mut cloud = |n: usize| -> Vec<[f32; 3]> {
@@ -176,16 +189,17 @@ mod tests {
                 })
                 .collect()
         };
-        let (a, b) = (cloud(3000), cloud(3000));
-        let (s, c) = 0.3f64.sin_cos();
-        let moved = Pose::from_row_major(&[
-            c, -s, 0.0, 1.5, s, c, 0.0, -0.7, 0.0, 0.0, 1.0, 0.1, 0.0, 0.0, 0.0, 1.0,
-        ])
-        .unwrap();
-        let mut got = vec![0.0; input_len(&cfg)];
-        voxelize(&cfg, &[(&a[..], Pose::IDENTITY), (&b[..], moved)], &mut got);
+        let clouds = [cloud(3000), cloud(3000), cloud(3000)];
+        let pose = |yaw: f64, x: f64, y: f64| {
+            let (s, c) = yaw.sin_cos();
+            Pose::from_row_major(&[
+                c, -s, 0.0, x, s, c, 0.0, y, 0.0, 0.0, 1.0, 0.1, 0.0, 0.0, 0.0, 1.0,
+            ])
+            .unwrap()
+        };
+        let poses = [Pose::IDENTITY, pose(0.3, 1.5, -0.7), pose(-0.2, -2.0, 0.4)];
         let mut want = vec![0.0f32; input_len(&cfg)];
-        for (t, (pts, pose)) in [(&a, Pose::IDENTITY), (&b, moved)].into_iter().enumerate() {
+        for (t, (pts, pose)) in clouds.iter().zip(poses).enumerate() {
             for p in pts
                 .iter()
                 .map(|p| pose.apply(*p))
@@ -203,16 +217,41 @@ mod tests {
                 }
             }
         }
-        let worst = got
-            .iter()
-            .zip(&want)
-            .map(|(g, w)| (g - w).abs())
-            .fold(0.0, f32::max);
-        assert!(worst < 1e-4, "largest difference {worst}");
         assert!(
-            want.iter().sum::<f32>() > 1000.0,
+            want.iter().sum::<f32>() > 3000.0,
             "most points land in the grid"
         );
+        // 1, 2 and 4 threads: whole sweeps only, whole sweeps and one shared in bands, and all
+        // three shared in bands; with 2 sweeps of 3, the third block stays zero.
+        for threads in [1, 2, 4] {
+            for count in [3, 2] {
+                let frames: Vec<(&[[f32; 3]], Pose)> = clouds[..count]
+                    .iter()
+                    .zip(poses)
+                    .map(|(c, p)| (&c[..], p))
+                    .collect();
+                let mut got = vec![1.0; input_len(&cfg)];
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap()
+                    .install(|| voxelize(&cfg, &frames, &mut got));
+                let block = z * h * w;
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .enumerate()
+                    .map(|(i, (g, w))| {
+                        if i < count * block {
+                            (g - w).abs()
+                        } else {
+                            g.abs()
+                        }
+                    })
+                    .fold(0.0, f32::max);
+                assert!(worst < 1e-4, "{threads} threads, {count} sweeps: {worst}");
+            }
+        }
     }
 
     #[test]
