@@ -75,6 +75,13 @@ impl Model {
 
     /// Run the network on a BEV input of shape (T·Z, H, W) (see [`crate::bev`]).
     pub fn forward(&self, input: &[f32]) -> Result<NetworkOutputs> {
+        let mut out = NetworkOutputs::default();
+        self.forward_into(input, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::forward`] into `out`, whose buffers are reused (a stream allocates them once).
+    pub fn forward_into(&self, input: &[f32], out: &mut NetworkOutputs) -> Result<()> {
         let c = &self.config;
         if input.len() != bev::input_len(c) {
             return Err(Error::InvalidArgument(format!(
@@ -87,20 +94,35 @@ impl Model {
             )));
         }
         let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
-        let out = self.network.forward_slice(input, dims)?;
-        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        Ok(NetworkOutputs {
-            detection: flat(&out.detection)?,
-            point: flat(&out.embedding.point)?,
-            thing: flat(&out.embedding.thing)?,
-            stuff: flat(&out.embedding.stuff)?,
-            unknown: flat(&out.embedding.unknown)?[0],
-        })
+        let raw = self.network.forward_slice(input, dims)?;
+        copy_into(&raw.detection, &mut out.detection)?;
+        copy_into(&raw.embedding.point, &mut out.point)?;
+        copy_into(&raw.embedding.thing, &mut out.thing)?;
+        copy_into(&raw.embedding.stuff, &mut out.stuff)?;
+        out.unknown = raw.embedding.unknown.flatten_all()?.to_vec1::<f32>()?[0];
+        Ok(())
     }
 }
 
+/// A tensor's values, row-major, into `out` (its capacity reused): straight from the CPU
+/// storage when the tensor is contiguous there.
+fn copy_into(t: &Tensor, out: &mut Vec<f32>) -> Result<()> {
+    out.clear();
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((a, b))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            out.extend_from_slice(&v[a..b]);
+            return Ok(());
+        }
+    }
+    out.extend(t.flatten_all()?.to_vec1::<f32>()?);
+    Ok(())
+}
+
 /// The network's outputs for one input, flattened row-major.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct NetworkOutputs {
     /// (7·things, h, w): α, dx, dy, log w, log l, sin 2θ, cos 2θ per thing class.
     pub detection: Vec<f32>,
@@ -147,6 +169,8 @@ pub struct Session {
     dbscan: Dbscan,
     /// The per-point buffers of `segment`, reused from frame to frame.
     frame: Frame,
+    /// The network's outputs, reused from frame to frame.
+    raw: NetworkOutputs,
     /// A pool of this session's own, or None: the process-wide rayon pool, shared by every
     /// session that has none (so parallel sessions never oversubscribe the cores).
     pool: Option<Arc<rayon::ThreadPool>>,
@@ -162,6 +186,7 @@ impl Session {
             keep_embeddings: false,
             dbscan: Dbscan::default(),
             frame: Frame::default(),
+            raw: NetworkOutputs::default(),
             pool: None,
             inference,
             model,
@@ -266,7 +291,8 @@ impl Session {
         let t_vox = Instant::now();
 
         // 2. Network.
-        let raw = model.forward(&self.input)?;
+        model.forward_into(&self.input, &mut self.raw)?;
+        let raw = &self.raw;
         let t_net = Instant::now();
 
         // 3. Decode: anchors → NMS → thing prototypes; stuff prototypes; point embeddings.
