@@ -6,15 +6,13 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use candle_core::Tensor;
-
 use crate::associate::{associate, Assignment, Association, ThingSet};
 use crate::bev;
 use crate::cluster::{Dbscan, NOISE};
 use crate::config::{InferenceConfig, ModelConfig};
 use crate::decode::{self, Anchor, Prototype};
 use crate::error::{Error, Result};
-use crate::network::Network;
+use crate::network::{Network, Workspace};
 use crate::result::{Box3, Instance, Segmentation, Timings, CLASS_IGNORED, CLASS_UNKNOWN};
 use crate::sweep::{History, PushReport, Sweep};
 use crate::weights::Weights;
@@ -75,13 +73,19 @@ impl Model {
 
     /// Run the network on a BEV input of shape (T·Z, H, W) (see [`crate::bev`]).
     pub fn forward(&self, input: &[f32]) -> Result<NetworkOutputs> {
-        let mut out = NetworkOutputs::default();
-        self.forward_into(input, &mut out)?;
-        Ok(out)
+        let mut ws = Workspace::default();
+        self.forward_into(input, &mut ws)?;
+        Ok(NetworkOutputs {
+            detection: ws.detection,
+            point: ws.point,
+            thing: ws.thing,
+            stuff: ws.stuff,
+            unknown: ws.unknown,
+        })
     }
 
-    /// [`Self::forward`] into `out`, whose buffers are reused (a stream allocates them once).
-    pub fn forward_into(&self, input: &[f32], out: &mut NetworkOutputs) -> Result<()> {
+    /// [`Self::forward`] into `ws`, whose buffers are reused: a stream allocates them once.
+    pub fn forward_into(&self, input: &[f32], ws: &mut Workspace) -> Result<()> {
         let c = &self.config;
         if input.len() != bev::input_len(c) {
             return Err(Error::InvalidArgument(format!(
@@ -94,35 +98,12 @@ impl Model {
             )));
         }
         let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
-        let raw = self.network.forward_slice(input, dims)?;
-        copy_into(&raw.detection, &mut out.detection)?;
-        copy_into(&raw.embedding.point, &mut out.point)?;
-        copy_into(&raw.embedding.thing, &mut out.thing)?;
-        copy_into(&raw.embedding.stuff, &mut out.stuff)?;
-        out.unknown = raw.embedding.unknown.flatten_all()?.to_vec1::<f32>()?[0];
-        Ok(())
+        Ok(self.network.run(input, dims, ws)?)
     }
-}
-
-/// A tensor's values, row-major, into `out` (its capacity reused): straight from the CPU
-/// storage when the tensor is contiguous there.
-fn copy_into(t: &Tensor, out: &mut Vec<f32>) -> Result<()> {
-    out.clear();
-    {
-        let (storage, layout) = t.storage_and_layout();
-        if let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((a, b))) =
-            (&*storage, layout.contiguous_offsets())
-        {
-            out.extend_from_slice(&v[a..b]);
-            return Ok(());
-        }
-    }
-    out.extend(t.flatten_all()?.to_vec1::<f32>()?);
-    Ok(())
 }
 
 /// The network's outputs for one input, flattened row-major.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct NetworkOutputs {
     /// (7·things, h, w): α, dx, dy, log w, log l, sin 2θ, cos 2θ per thing class.
     pub detection: Vec<f32>,
@@ -169,8 +150,8 @@ pub struct Session {
     dbscan: Dbscan,
     /// The per-point buffers of `segment`, reused from frame to frame.
     frame: Frame,
-    /// The network's outputs, reused from frame to frame.
-    raw: NetworkOutputs,
+    /// The network's maps and outputs, reused from frame to frame.
+    ws: Workspace,
     /// A pool of this session's own, or None: the process-wide rayon pool, shared by every
     /// session that has none (so parallel sessions never oversubscribe the cores).
     pool: Option<Arc<rayon::ThreadPool>>,
@@ -186,7 +167,7 @@ impl Session {
             keep_embeddings: false,
             dbscan: Dbscan::default(),
             frame: Frame::default(),
-            raw: NetworkOutputs::default(),
+            ws: Workspace::default(),
             pool: None,
             inference,
             model,
@@ -291,8 +272,8 @@ impl Session {
         let t_vox = Instant::now();
 
         // 2. Network.
-        model.forward_into(&self.input, &mut self.raw)?;
-        let raw = &self.raw;
+        model.forward_into(&self.input, &mut self.ws)?;
+        let raw = &self.ws;
         let t_net = Instant::now();
 
         // 3. Decode: anchors → NMS → thing prototypes; stuff prototypes; point embeddings.

@@ -4,7 +4,9 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::layers::{upsample2, ConvBn, ResBlock};
+use super::conv::Dims;
+use super::layers::{upsample2, upsample2_into, ConvBn, ResBlock};
+use super::Workspace;
 use crate::config::ModelConfig;
 
 #[derive(Clone, Debug)]
@@ -72,9 +74,56 @@ impl Backbone {
         self.after_stem(self.stem.forward_t(x, train)?, train)
     }
 
-    /// Inference on a borrowed (N, T·Z, H, W) buffer.
-    pub fn forward_slice(&self, x: &[f32], dims: (usize, usize, usize, usize)) -> Result<Tensor> {
-        self.after_stem(self.stem.forward_slice(x, dims)?, false)
+    /// Inference on borrowed buffers: the fused 1/4-scale map of the (N, T·Z, H, W) input `x`
+    /// into `ws.fpn[0]`; every intermediate map goes to a buffer of `ws` of its own, so that a
+    /// stream of same-size inputs reuses them all. Returns the fused map's dims.
+    pub fn run(&self, x: &[f32], dims: Dims, ws: &mut Workspace) -> Result<Dims> {
+        let mut input = std::mem::take(&mut ws.stem);
+        let mut d = self.stem.run(x, dims, None, None, &mut input)?;
+        let mut scale_dims = [d; 3];
+        for (s, stage) in self.stages.iter().enumerate() {
+            // The last block writes the stage's own buffer, earlier ones alternate with a spare.
+            let mut bufs = [
+                std::mem::take(&mut ws.scales[s]),
+                std::mem::take(&mut ws.spare[s]),
+            ];
+            for (i, block) in stage.iter().enumerate() {
+                let slot = (stage.len() - 1 - i) % 2;
+                let mut dst = std::mem::take(&mut bufs[slot]);
+                let src: &[f32] = if i == 0 { &input } else { &bufs[1 - slot] };
+                d = block.run(src, d, &mut ws.a[s], &mut ws.skip[s], &mut dst)?;
+                bufs[slot] = dst;
+            }
+            let [out, spare] = bufs;
+            ws.spare[s] = spare;
+            // The stage's input goes back to its place; its output feeds the next stage.
+            match s {
+                0 => ws.stem = std::mem::replace(&mut input, out),
+                _ => ws.scales[s - 1] = std::mem::replace(&mut input, out),
+            }
+            scale_dims[s] = d;
+        }
+        ws.scales[2] = input;
+        // Top-down, as in `after_stem`: each level's map in a buffer of its own.
+        let mut fd =
+            self.laterals[2].run(&ws.scales[2], scale_dims[2], None, None, &mut ws.fpn[2])?;
+        for s in (0..2).rev() {
+            let ud = upsample2_into(&ws.fpn[s + 1], fd, &mut ws.up[s]);
+            if ud != (scale_dims[s].0, ud.1, scale_dims[s].2, scale_dims[s].3) {
+                candle_core::bail!(
+                    "FPN: upsampled {ud:?} does not match stage {s} {:?}",
+                    scale_dims[s]
+                );
+            }
+            fd = self.laterals[s].run(
+                &ws.scales[s],
+                scale_dims[s],
+                Some(&ws.up[s]),
+                Some(false),
+                &mut ws.fpn[s],
+            )?;
+        }
+        Ok(fd)
     }
 
     fn after_stem(&self, mut x: Tensor, train: bool) -> Result<Tensor> {

@@ -3,7 +3,9 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
+use super::conv::Dims;
 use super::layers::ConvBn;
+use super::Workspace;
 use crate::config::{ModelConfig, DET_OUTPUTS};
 
 /// `head_layers` 3×3 ConvBn+ReLU layers, shared shape of both heads' trunks.
@@ -21,6 +23,25 @@ fn run_trunk(layers: &[ConvBn], x: &Tensor, train: bool) -> Result<Tensor> {
     layers
         .iter()
         .try_fold(x.clone(), |x, l| l.forward_t(&x, train))
+}
+
+/// The trunk on borrowed buffers, alternating between `bufs`; the index of the one holding the
+/// result, and its dims.
+fn run_trunk_into(
+    layers: &[ConvBn],
+    x: &[f32],
+    dims: Dims,
+    bufs: &mut [Vec<f32>; 2],
+) -> Result<(usize, Dims)> {
+    let mut d = dims;
+    for (i, l) in layers.iter().enumerate() {
+        let slot = i % 2;
+        let mut dst = std::mem::take(&mut bufs[slot]);
+        let src: &[f32] = if i == 0 { x } else { &bufs[1 - slot] };
+        d = l.run(src, d, None, None, &mut dst)?;
+        bufs[slot] = dst;
+    }
+    Ok(((layers.len() + 1) % 2, d))
 }
 
 fn fold_trunk(layers: &[ConvBn]) -> Result<Vec<ConvBn>> {
@@ -57,6 +78,18 @@ impl DetectionHead {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         self.out
             .forward_t(&run_trunk(&self.layers, x, train)?, train)
+    }
+
+    /// Inference on borrowed buffers: the detection map of `features` into `ws.detection`.
+    pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
+        let (t, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
+        let src: &[f32] = if self.layers.is_empty() {
+            features
+        } else {
+            &ws.head[t]
+        };
+        self.out.run(src, d, None, None, &mut ws.detection)?;
+        Ok(())
     }
 }
 
@@ -125,5 +158,43 @@ impl EmbeddingHead {
             stuff,
             unknown: self.unknown.clone(),
         })
+    }
+
+    /// Inference on borrowed buffers: the point, thing and stuff branches of `features` into
+    /// `ws.point`, `ws.thing` and `ws.stuff` (N × S × (F+1)), and U into `ws.unknown`.
+    pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
+        let (t, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
+        let src: &[f32] = if self.layers.is_empty() {
+            features
+        } else {
+            &ws.head[t]
+        };
+        self.point.run(src, d, None, None, &mut ws.point)?;
+        self.thing.run(src, d, None, None, &mut ws.thing)?;
+        // Stuff: global average pool of the features, then the linear map (y = W·x + b).
+        let (n, c, h, w) = dims;
+        let weight = self.stuff.weight().to_vec2::<f32>()?;
+        let bias = match self.stuff.bias() {
+            Some(b) => b.to_vec1::<f32>()?,
+            None => vec![0.0; weight.len()],
+        };
+        ws.stuff.clear();
+        for image in features.chunks_exact(c * h * w) {
+            let pooled: Vec<f32> = image
+                .chunks_exact(h * w)
+                .map(|plane| plane.iter().sum::<f32>() / (h * w) as f32)
+                .collect();
+            ws.stuff.extend(
+                weight.iter().zip(&bias).map(|(row, b)| {
+                    b + row.iter().zip(&pooled).map(|(wi, xi)| wi * xi).sum::<f32>()
+                }),
+            );
+        }
+        debug_assert_eq!(
+            ws.stuff.len(),
+            n * self.num_stuff * (weight.len() / self.num_stuff)
+        );
+        ws.unknown = self.unknown.flatten_all()?.to_vec1::<f32>()?[0];
+        Ok(())
     }
 }

@@ -4,7 +4,7 @@
 use candle_core::{ModuleT, Result, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, VarBuilder};
 
-use super::conv::{self, ConvShape, FusedConv};
+use super::conv::{self, ConvShape, Dims, FusedConv};
 
 const BN_EPS: f64 = 1e-5;
 
@@ -131,16 +131,34 @@ impl ConvBn {
         self.apply(x, train, None, self.relu)
     }
 
-    /// The layer on a borrowed CPU buffer (N, C, H, W), read in place once folded (no copy of
-    /// the network input into a tensor).
-    pub fn forward_slice(&self, x: &[f32], dims: (usize, usize, usize, usize)) -> Result<Tensor> {
-        match &self.fused {
-            Some(f) => f.apply_slice(x, dims, self.relu),
-            None => self.forward_t(
-                &Tensor::from_slice(x, dims, &candle_core::Device::Cpu)?,
-                false,
-            ),
+    /// Inference on borrowed CPU buffers: `out` ← the layer's `relu?(bn(conv(x)) + residual?)`
+    /// of the (N, C, H, W) buffer `x` (with the layer's own ReLU when `relu` is None). Once
+    /// folded this is one kernel pass into `out`, whose capacity is reused; an unfolded layer
+    /// (or a shape the kernels do not cover) goes through candle. Returns the output's dims.
+    pub fn run(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        residual: Option<&[f32]>,
+        relu: Option<bool>,
+        out: &mut Vec<f32>,
+    ) -> Result<Dims> {
+        let relu = relu.unwrap_or(self.relu);
+        if let Some(f) = &self.fused {
+            return f.run_into(x, dims, residual, relu, out);
         }
+        let cpu = &candle_core::Device::Cpu;
+        let (n, _, h, w) = dims;
+        let shape = self.shape()?;
+        let (ho, wo) = shape.out_hw(h, w)?;
+        let out_dims = (n, shape.cout, ho, wo);
+        let r = residual
+            .map(|r| Tensor::from_slice(r, out_dims, cpu))
+            .transpose()?;
+        let y = self.apply(&Tensor::from_slice(x, dims, cpu)?, false, r.as_ref(), relu)?;
+        out.clear();
+        out.extend(y.flatten_all()?.to_vec1::<f32>()?);
+        Ok(out_dims)
     }
 
     /// `self(x) + residual` (no ReLU, whatever the layer's own setting).
@@ -185,6 +203,45 @@ impl ResBlock {
         let y = self.a.forward_t(x, train)?;
         self.b.apply(&y, train, Some(&s), true)
     }
+}
+
+impl ResBlock {
+    /// Inference on borrowed buffers: `out` ← the block of `x`; `a` and `skip` hold the
+    /// intermediate maps (all reused from frame to frame).
+    pub fn run(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        a: &mut Vec<f32>,
+        skip: &mut Vec<f32>,
+        out: &mut Vec<f32>,
+    ) -> Result<Dims> {
+        let shortcut: &[f32] = match &self.skip {
+            Some(s) => {
+                s.run(x, dims, None, None, skip)?;
+                &skip[..]
+            }
+            None => x,
+        };
+        let a_dims = self.a.run(x, dims, None, None, a)?;
+        self.b.run(a, a_dims, Some(shortcut), Some(true), out)
+    }
+}
+
+/// Nearest-neighbour 2× upsampling of an (N, C, H, W) buffer into `out` (reused).
+pub fn upsample2_into(x: &[f32], (n, c, h, w): Dims, out: &mut Vec<f32>) -> Dims {
+    let (h2, w2) = (2 * h, 2 * w);
+    out.resize(n * c * h2 * w2, 0.0);
+    for (src, dst) in x.chunks_exact(h * w).zip(out.chunks_exact_mut(h2 * w2)) {
+        for (r, row) in src.chunks_exact(w).enumerate() {
+            let (top, bottom) = dst[2 * r * w2..(2 * r + 2) * w2].split_at_mut(w2);
+            for (pair, &v) in top.chunks_exact_mut(2).zip(row) {
+                pair.fill(v);
+            }
+            bottom.copy_from_slice(top);
+        }
+    }
+    (n, c, h2, w2)
 }
 
 /// Nearest-neighbour 2× upsampling by broadcast. candle 0.11's `upsample_nearest2d` backward

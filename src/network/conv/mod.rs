@@ -138,7 +138,10 @@ pub fn record<R>(f: impl FnOnce() -> R) -> (R, Vec<ConvCall>) {
 }
 
 /// Add a call to the recording of this thread, if one is on.
-fn note_call(shape: ConvShape, (n, _, h, w): (usize, usize, usize, usize)) {
+/// (N, C, H, W) of a row-major buffer.
+pub type Dims = (usize, usize, usize, usize);
+
+fn note_call(shape: ConvShape, (n, _, h, w): Dims) {
     RECORDING.with(|r| {
         if let Some(calls) = r.borrow_mut().as_mut() {
             calls.push(ConvCall { shape, n, h, w });
@@ -1083,13 +1086,17 @@ impl FusedConv {
         self.packed.shape
     }
 
-    /// `relu?(conv(x) + bias)` of a borrowed (n, cin, h, w) buffer, read in place.
-    pub fn apply_slice(
+    /// `relu?(conv(x) + bias + residual?)` of a borrowed (n, cin, h, w) buffer, read in place,
+    /// into `out`, resized to the output (a buffer reused from frame to frame keeps its size,
+    /// so nothing is allocated or zeroed). Returns the output's dims.
+    pub fn run_into(
         &self,
         x: &[f32],
-        dims: (usize, usize, usize, usize),
+        dims: Dims,
+        residual: Option<&[f32]>,
         relu: bool,
-    ) -> Result<Tensor> {
+        out: &mut Vec<f32>,
+    ) -> Result<Dims> {
         let (n, c, h, w) = dims;
         let shape = self.packed.shape;
         note_call(shape, dims);
@@ -1100,16 +1107,13 @@ impl FusedConv {
             );
         }
         let (ho, wo) = shape.out_hw(h, w)?;
-        let call = Call {
-            x,
-            n,
-            h,
-            w,
-            residual: None,
-            relu,
-        };
-        let out = forward_new(&self.packed, call)?;
-        Tensor::from_vec(out, (n, shape.cout, ho, wo), &candle_core::Device::Cpu)
+        let len = n * shape.cout * ho * wo;
+        if out.len() != len {
+            out.clear();
+            out.resize(len, 0.0);
+        }
+        forward(&self.packed, x, n, h, w, residual, relu, out)?;
+        Ok((n, shape.cout, ho, wo))
     }
 
     /// `relu?(conv(x) + bias + residual?)`; `x` (and the residual) must be f32 on the CPU.
