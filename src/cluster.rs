@@ -97,6 +97,10 @@ pub struct Dbscan {
     cell_state: Vec<(u32, bool)>,
     /// Per cell: the box (lo then hi, padded) around its cores' features.
     cell_boxes: Vec<f32>,
+    /// Per root: the lowest original index of its component, then its label; and the
+    /// (lowest index, root) pairs in label order.
+    first: Vec<AtomicU32>,
+    roots: Vec<(u32, u32)>,
     core: Vec<AtomicBool>,
     parent: Vec<AtomicU32>,
     /// Per sorted position: the cluster label.
@@ -183,10 +187,13 @@ impl Dbscan {
         const CHUNK: usize = 512;
         let cells = &self.cells[..self.cells.len() - 1];
         let bounds = &self.cells;
+        // Written in place (no per-chunk vectors: a stream reuses the buffer).
         self.runs.clear();
+        self.runs.resize(cells.len(), Runs::default());
         self.runs
-            .par_extend(cells.par_chunks(CHUNK).flat_map_iter(|chunk| {
-                let mut out = vec![Runs::default(); chunk.len()];
+            .par_chunks_mut(CHUNK)
+            .zip(cells.par_chunks(CHUNK))
+            .for_each(|(out, chunk)| {
                 // The point's own column first: core counting usually stops inside it.
                 let r = REACH as i64;
                 let columns = std::iter::once((0, 0)).chain(
@@ -222,8 +229,7 @@ impl Dbscan {
                         }
                     }
                 }
-                out
-            }));
+            });
     }
 
     /// Sorted positions of cell `ci`'s points, and its neighbour runs.
@@ -428,34 +434,41 @@ impl Dbscan {
     }
 
     /// Label the core points: components numbered by their lowest original index.
-    fn number_clusters(&self) {
+    fn number_clusters(&mut self) {
         let n = self.order.len();
         // first[root] = the lowest original index among the component's cores.
-        let first: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(u32::MAX)).collect();
+        let mut first = std::mem::take(&mut self.first);
+        resize_with(&mut first, n, || AtomicU32::new(u32::MAX));
+        let mut roots = std::mem::take(&mut self.roots);
+        let this = &*self;
         (0..n).into_par_iter().for_each(|pos| {
-            self.sorted_labels[pos].store(NOISE, Relaxed);
-            if self.core[pos].load(Relaxed) {
-                let r = self.find(pos as u32) as usize;
-                first[r].fetch_min(self.order[pos].1, Relaxed);
+            first[pos].store(u32::MAX, Relaxed);
+        });
+        (0..n).into_par_iter().for_each(|pos| {
+            this.sorted_labels[pos].store(NOISE, Relaxed);
+            if this.core[pos].load(Relaxed) {
+                let r = this.find(pos as u32) as usize;
+                first[r].fetch_min(this.order[pos].1, Relaxed);
             }
         });
-        let mut roots: Vec<(u32, u32)> = (0..n)
-            .filter_map(|r| {
-                let f = first[r].load(Relaxed);
-                (f != u32::MAX).then_some((f, r as u32))
-            })
-            .collect();
+        roots.clear();
+        roots.extend((0..n).filter_map(|r| {
+            let f = first[r].load(Relaxed);
+            (f != u32::MAX).then_some((f, r as u32))
+        }));
         roots.sort_unstable();
         // Reuse `first` as root → label.
         for (label, &(_, r)) in roots.iter().enumerate() {
             first[r as usize].store(label as u32, Relaxed);
         }
         (0..n).into_par_iter().for_each(|pos| {
-            if self.core[pos].load(Relaxed) {
-                let r = self.find(pos as u32) as usize;
-                self.sorted_labels[pos].store(first[r].load(Relaxed) as i32, Relaxed);
+            if this.core[pos].load(Relaxed) {
+                let r = this.find(pos as u32) as usize;
+                this.sorted_labels[pos].store(first[r].load(Relaxed) as i32, Relaxed);
             }
         });
+        self.first = first;
+        self.roots = roots;
     }
 
     /// A border point joins the lowest-numbered cluster among its core neighbours.
