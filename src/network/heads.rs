@@ -171,7 +171,8 @@ impl EmbeddingHead {
         };
         self.point.run(src, d, None, None, &mut ws.point)?;
         self.thing.run(src, d, None, None, &mut ws.thing)?;
-        // Stuff: global average pool of the features, then the linear map (y = W·x + b).
+        // Stuff: global average pool of the features (summed in f64: a plane of the paper
+        // preset has 65,536 values), then the linear map (y = W·x + b).
         let (n, c, h, w) = dims;
         let weight = self.stuff.weight().to_vec2::<f32>()?;
         let bias = match self.stuff.bias() {
@@ -182,7 +183,7 @@ impl EmbeddingHead {
         for image in features.chunks_exact(c * h * w) {
             let pooled: Vec<f32> = image
                 .chunks_exact(h * w)
-                .map(|plane| plane.iter().sum::<f32>() / (h * w) as f32)
+                .map(|plane| (plane.iter().map(|&v| v as f64).sum::<f64>() / (h * w) as f64) as f32)
                 .collect();
             ws.stuff.extend(
                 weight.iter().zip(&bias).map(|(row, b)| {
