@@ -316,6 +316,76 @@ mod tests {
     use super::*;
 
     #[test]
+    fn matches_a_point_by_point_reference_on_every_path() {
+        // Many anchors (cells with a fixed set, scored in lanes, and searched cells), few
+        // anchors (every point sees all: one set of lanes), and more competitors than lanes.
+        let mut rng = crate::rng::SplitMix64::new(21);
+        let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+        let f = 8;
+        let points: Vec<[f32; 3]> = (0..3000)
+            .map(|_| [v(-30.0, 30.0), v(-30.0, 30.0), 0.0])
+            .collect();
+        let emb: Vec<f32> = (0..3000 * f).map(|_| v(-1.0, 1.0)).collect();
+        let proto = |v: &mut dyn FnMut(f64, f64) -> f32| Prototype {
+            mu: (0..f).map(|_| v(-1.0, 1.0)).collect(),
+            log_var: v(-1.0, 1.0),
+        };
+        let centers: Vec<[f32; 2]> = (0..40).map(|_| [v(-30.0, 30.0), v(-30.0, 30.0)]).collect();
+        let protos: Vec<Prototype> = (0..40).map(|_| proto(&mut v)).collect();
+        let stuff = vec![proto(&mut v), proto(&mut v)];
+        for (n_things, k) in [(40, 4), (3, 4), (40, 7)] {
+            let things = ThingSet {
+                centers: &centers[..n_things],
+                prototypes: &protos[..n_things],
+            };
+            let mut out = Vec::new();
+            associate(&points, &emb, f, &things, &stuff, -2.0, k, &mut out);
+            for (i, p) in points.iter().enumerate() {
+                let phi = &emb[i * f..(i + 1) * f];
+                let mut near: Vec<(f32, u32)> = things
+                    .centers
+                    .iter()
+                    .enumerate()
+                    .map(|(t, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2), t as u32))
+                    .collect();
+                near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let mut chosen: Vec<u32> = near.iter().take(k).map(|n| n.1).collect();
+                chosen.sort_unstable();
+                let mut scored: Vec<(Assignment, f32)> = chosen
+                    .iter()
+                    .map(|&t| {
+                        (
+                            Assignment::Thing(t),
+                            association_score(phi, &protos[t as usize]),
+                        )
+                    })
+                    .collect();
+                scored.extend(
+                    stuff
+                        .iter()
+                        .enumerate()
+                        .map(|(s, q)| (Assignment::Stuff(s as u32), association_score(phi, q))),
+                );
+                let mut best = (Assignment::Unknown, -2.0f32);
+                for &(w, s) in &scored {
+                    if s > best.1 {
+                        best = (w, s);
+                    }
+                }
+                let max = scored.iter().map(|c| c.1).fold(-2.0f32, f32::max);
+                let z: f32 =
+                    scored.iter().map(|c| (c.1 - max).exp()).sum::<f32>() + (-2.0 - max).exp();
+                assert_eq!(
+                    out[i].assignment, best.0,
+                    "{n_things} anchors, k {k}, point {i}"
+                );
+                let want = (-2.0 - max).exp() / z;
+                assert!((out[i].unknown_prob - want).abs() < 1e-6, "point {i}");
+            }
+        }
+    }
+
+    #[test]
     fn eq1_on_a_two_prototype_case_by_hand() {
         // F = 2, φ = (1, 0).
         let phi = [1.0, 0.0];
