@@ -177,17 +177,26 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
     ]);
     let (w, tuned) = (tmp("tune.safetensors"), tmp("tuned.safetensors"));
     ok(&["init", "--preset", "tiny", "--seed", "3", "--out", s(&w)]);
-    let out = ok(&[
-        "tune",
-        "--weights",
-        s(&w),
-        "--dataset",
-        s(&data),
-        "--out",
-        s(&tuned),
-        "--grid",
-        "0,1",
-    ]);
+    let tune = |grid: &str| {
+        osis(&[
+            "tune",
+            "--weights",
+            s(&w),
+            "--dataset",
+            s(&data),
+            "--out",
+            s(&tuned),
+            "--grid",
+            grid,
+        ])
+    };
+    let run = tune("0,1");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let out = String::from_utf8(run.stdout).unwrap();
     assert!(
         out.contains("vehicle") && out.contains("motorbike"),
         "{out}"
@@ -219,17 +228,7 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
     // The same tensors: only the config and metadata changed.
     let before = osis::Weights::from_file(&w).unwrap();
     assert_eq!(before.tensors.len(), t.tensors.len());
-    let bad = osis(&[
-        "tune",
-        "--weights",
-        s(&w),
-        "--dataset",
-        s(&data),
-        "--out",
-        s(&tuned),
-        "--grid",
-        "0.5,2",
-    ]);
+    let bad = tune("0.5,2");
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("τ grid"));
 }

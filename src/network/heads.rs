@@ -25,14 +25,14 @@ fn run_trunk(layers: &[ConvBn], x: &Tensor, train: bool) -> Result<Tensor> {
         .try_fold(x.clone(), |x, l| l.forward_t(&x, train))
 }
 
-/// The trunk on borrowed buffers, alternating between `bufs`; the index of the one holding the
-/// result, and its dims.
-fn run_trunk_into(
+/// The trunk on borrowed buffers, alternating between `bufs`: its output (`x` itself when it
+/// has no layer) and that output's dims.
+fn run_trunk_into<'a>(
     layers: &[ConvBn],
-    x: &[f32],
+    x: &'a [f32],
     dims: Dims,
-    bufs: &mut [Vec<f32>; 2],
-) -> Result<(usize, Dims)> {
+    bufs: &'a mut [Vec<f32>; 2],
+) -> Result<(&'a [f32], Dims)> {
     let mut d = dims;
     for (i, l) in layers.iter().enumerate() {
         let slot = i % 2;
@@ -41,7 +41,10 @@ fn run_trunk_into(
         d = l.run(src, d, None, None, &mut dst)?;
         bufs[slot] = dst;
     }
-    Ok(((layers.len() + 1) % 2, d))
+    Ok(match layers.len() {
+        0 => (x, d),
+        n => (&bufs[(n - 1) % 2], d),
+    })
 }
 
 fn fold_trunk(layers: &[ConvBn]) -> Result<Vec<ConvBn>> {
@@ -82,12 +85,7 @@ impl DetectionHead {
 
     /// Inference on borrowed buffers: the detection map of `features` into `ws.detection`.
     pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
-        let (t, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
-        let src: &[f32] = if self.layers.is_empty() {
-            features
-        } else {
-            &ws.head[t]
-        };
+        let (src, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
         self.out.run(src, d, None, None, &mut ws.detection)?;
         Ok(())
     }
@@ -163,12 +161,7 @@ impl EmbeddingHead {
     /// Inference on borrowed buffers: the point, thing and stuff branches of `features` into
     /// `ws.point`, `ws.thing` and `ws.stuff` (N × S × (F+1)), and U into `ws.unknown`.
     pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
-        let (t, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
-        let src: &[f32] = if self.layers.is_empty() {
-            features
-        } else {
-            &ws.head[t]
-        };
+        let (src, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
         self.point.run(src, d, None, None, &mut ws.point)?;
         self.thing.run(src, d, None, None, &mut ws.thing)?;
         // Stuff: global average pool of the features (summed in f64: a plane of the paper
