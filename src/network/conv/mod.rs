@@ -1260,6 +1260,10 @@ mod tests {
         // 1×1 on planes of whole vectors: read in place as one row per image, split in pieces.
         (2, 5, 7, 6, 12, 1, 1),
         (1, 9, 13, 20, 20, 1, 1),
+        // 3×3 stride 2 with short output rows (20 × 20 out, as the `default` preset's
+        // 64 → 96), and a 7 × 5 output.
+        (1, 64, 96, 40, 40, 3, 2),
+        (1, 5, 7, 13, 9, 3, 2),
     ];
 
     #[test]
