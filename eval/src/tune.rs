@@ -23,7 +23,9 @@ pub struct TuneReport {
     pub grid: Vec<f32>,
     /// `pq[g][c]`: class c's PQ (%) at τ = `grid[g]`, pooled over the splits.
     pub pq: Vec<Vec<f64>>,
-    /// Class c's instances (TP + FN) in the splits; a class with none keeps the model's τ.
+    /// Class c's instances in the splits, as TP + FN at the grid's first τ (the evaluator
+    /// does not count an unmatched segment under `min_points`); a class with none keeps the
+    /// model's τ.
     pub instances: Vec<u64>,
     /// The τ picked per class.
     #[serde(serialize_with = "shortest")]
