@@ -190,6 +190,14 @@ impl Dataset {
         self.root.join("sequences").join(seq)
     }
 
+    /// What the split is, from the first lines of its README.md (a Sim4D split names its
+    /// seed, size and regenerating command there), for the records of models made from it.
+    pub fn spec(&self) -> Option<String> {
+        let readme = std::fs::read_to_string(self.root.join("README.md")).ok()?;
+        let spec = readme.lines().take(4).collect::<Vec<_>>().join(" ");
+        Some(spec.trim().to_string())
+    }
+
     pub fn velodyne_path(&self, seq: &str, i: usize) -> PathBuf {
         self.sequence_dir(seq)
             .join("velodyne")

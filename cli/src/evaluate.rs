@@ -160,11 +160,8 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     weights.config.validate()?;
     let record = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
-        "datasets": args.datasets.iter().map(|d| {
-            // A Sim4D split names its seed and size in its README's first line.
-            let spec = std::fs::read_to_string(d.join("README.md")).ok()
-                .and_then(|r| r.lines().next().map(|l| l.trim_start_matches("# ").to_string()));
-            serde_json::json!({ "path": d.display().to_string(), "spec": spec })
+        "datasets": datasets.iter().map(|d| {
+            serde_json::json!({ "path": d.root.display().to_string(), "spec": d.spec() })
         }).collect::<Vec<_>>(),
         "min_points": args.min_points,
         "range": args.range,

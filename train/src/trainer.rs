@@ -428,16 +428,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
         .get("osis.training")
         .and_then(|t| serde_json::from_str(t).ok())
         .filter(|_| o.resume.is_some());
-    let data_spec = std::fs::read_to_string(o.data.join("README.md"))
-        .ok()
-        .map(|r| {
-            r.lines()
-                .take(4)
-                .collect::<Vec<_>>()
-                .join(" ")
-                .trim()
-                .to_string()
-        });
+    let data_spec = ds.spec();
     let cfg = init.config.clone();
     let varmap = VarMap::new();
     let net =
