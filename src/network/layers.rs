@@ -203,9 +203,7 @@ impl ResBlock {
         let y = self.a.forward_t(x, train)?;
         self.b.apply(&y, train, Some(&s), true)
     }
-}
 
-impl ResBlock {
     /// Inference on borrowed buffers: `out` ← the block of `x`; `a` and `skip` hold the
     /// intermediate maps (all reused from frame to frame).
     pub fn run(
