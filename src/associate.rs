@@ -78,6 +78,47 @@ struct Candidates {
     start: Vec<u32>,
     items: Vec<u32>,
     fixed: Vec<bool>,
+    /// Where a cell is not fixed: per quarter (−x−y, +x−y, −x+y, +x+y) the offset in
+    /// `quarter_sets` of its k nearest when they are the same for all of its points, else
+    /// [`NO_SET`].
+    quarters: Vec<[u32; 4]>,
+    quarter_sets: Vec<u32>,
+    k: usize,
+}
+
+/// A quarter without a set of its own.
+const NO_SET: u32 = u32::MAX;
+
+/// The k nearest of `candidates` to `centre` (ascending index), when they are the k nearest of
+/// every point of the square of half-side `half` around it: each of them nearer than each other
+/// candidate at all four corners (a hair outside, against rounding). Where one anchor is nearer
+/// than another is a half-plane, so the corners decide for the square.
+fn fixed_set(
+    centers: &[[f32; 2]],
+    candidates: &[u32],
+    centre: [f32; 2],
+    half: f32,
+    k: usize,
+) -> Option<Vec<u32>> {
+    let d2 = |a: u32, x: [f32; 2]| {
+        let c = centers[a as usize];
+        (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2)
+    };
+    let mut by_centre = candidates.to_vec();
+    by_centre.sort_by(|&a, &b| d2(a, centre).total_cmp(&d2(b, centre)).then(a.cmp(&b)));
+    let (set, rest) = by_centre.split_at(k.min(by_centre.len()));
+    let h = half + 1e-3;
+    let corners =
+        [[-h, -h], [-h, h], [h, -h], [h, h]].map(|o| [centre[0] + o[0], centre[1] + o[1]]);
+    let fixed = set.iter().all(|&a| {
+        rest.iter()
+            .all(|&b| corners.iter().all(|&x| d2(a, x) < d2(b, x)))
+    });
+    fixed.then(|| {
+        let mut set = set.to_vec();
+        set.sort_unstable();
+        set
+    })
 }
 
 impl Candidates {
@@ -95,7 +136,8 @@ impl Candidates {
             .expect("fewer than 2^32 anchors build a tree");
         let kk = NonZero::new(k).expect("k >= 1");
         let r = CELL * std::f32::consts::FRAC_1_SQRT_2;
-        let lists: Vec<(Vec<u32>, bool)> = (0..cols * rows)
+        #[allow(clippy::type_complexity)]
+        let lists: Vec<(Vec<u32>, bool, [Option<Vec<u32>>; 4])> = (0..cols * rows)
             .into_par_iter()
             .map(|c| {
                 let q = [
@@ -119,39 +161,33 @@ impl Candidates {
                     .map(|h| h.item)
                     .collect();
                 v.sort_unstable();
-                // The k nearest of the centre, and whether they are the k nearest of every
-                // point of the cell: each of them nearer than each other candidate at all four
-                // corners (a hair outside the cell, against rounding). Where one anchor is
-                // nearer than another is a half-plane, so the corners decide for the square.
-                let d2 = |a: u32, x: [f32; 2]| {
-                    let c = centers[a as usize];
-                    (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2)
-                };
-                let mut by_centre = v.clone();
-                by_centre.sort_by(|&a, &b| d2(a, q).total_cmp(&d2(b, q)).then(a.cmp(&b)));
-                let (set, rest) = by_centre.split_at(k.min(by_centre.len()));
-                let h = 0.5 * CELL + 1e-3;
-                let corners =
-                    [[-h, -h], [-h, h], [h, -h], [h, h]].map(|o| [q[0] + o[0], q[1] + o[1]]);
-                let fixed = set.iter().all(|&a| {
-                    rest.iter()
-                        .all(|&b| corners.iter().all(|&x| d2(a, x) < d2(b, x)))
-                });
-                if fixed {
-                    let mut set = set.to_vec();
-                    set.sort_unstable();
-                    (set, true)
-                } else {
-                    (v, false)
+                if let Some(set) = fixed_set(centers, &v, q, 0.5 * CELL, k) {
+                    return (set, true, [None, None, None, None]);
                 }
+                // Not one set for the whole cell: perhaps one per quarter of it.
+                let quarters = [[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]].map(|o| {
+                    let qc = [q[0] + o[0] * 0.25 * CELL, q[1] + o[1] * 0.25 * CELL];
+                    fixed_set(centers, &v, qc, 0.25 * CELL, k)
+                });
+                (v, false, quarters)
             })
             .collect();
         let mut start = Vec::with_capacity(lists.len() + 1);
         let mut items = Vec::with_capacity(lists.iter().map(|l| l.0.len()).sum());
         let fixed = lists.iter().map(|l| l.1).collect();
-        for (l, _) in &lists {
+        let mut quarters = Vec::with_capacity(lists.len());
+        let mut quarter_sets = Vec::new();
+        for (l, _, qs) in &lists {
             start.push(items.len() as u32);
             items.extend_from_slice(l);
+            quarters.push(qs.each_ref().map(|q| match q {
+                Some(set) => {
+                    let at = quarter_sets.len() as u32;
+                    quarter_sets.extend_from_slice(set);
+                    at
+                }
+                None => NO_SET,
+            }));
         }
         start.push(items.len() as u32);
         Self {
@@ -161,6 +197,9 @@ impl Candidates {
             start,
             items,
             fixed,
+            quarters,
+            quarter_sets,
+            k,
         }
     }
 
@@ -176,11 +215,20 @@ impl Candidates {
     ) -> &'a [u32] {
         let c = self.cell_of(p);
         if self.fixed[c] {
-            self.list(c)
-        } else {
-            self.k_nearest(p, centers, k, near, out);
-            out
+            return self.list(c);
         }
+        // The quarter of the cell the point is in.
+        let half = |a: usize, n: usize| {
+            let u = ((p[a] - self.origin[a]) / CELL).max(0.0);
+            let i = (u as usize).min(n - 1);
+            usize::from(u - i as f32 >= 0.5)
+        };
+        let at = self.quarters[c][half(1, self.rows) * 2 + half(0, self.cols)];
+        if at != NO_SET {
+            return &self.quarter_sets[at as usize..at as usize + self.k];
+        }
+        self.k_nearest(p, centers, k, near, out);
+        out
     }
 
     /// The k anchors nearest to `p` (by distance, then index), in ascending index order.
@@ -440,8 +488,12 @@ mod tests {
             .collect();
         for k in [1, 4, 7] {
             let c = Candidates::new(&points, &centers, k);
-            // Both kinds of cell occur: with one set for all their points, and searched.
+            // Every kind of cell occurs: with one set for all their points, with one for some
+            // of their quarters, and searched.
             assert!(c.fixed.contains(&true) && c.fixed.contains(&false), "k {k}");
+            let quarters = c.quarters.iter().flatten();
+            assert!(quarters.clone().any(|&q| q != NO_SET), "k {k}");
+            assert!(quarters.clone().any(|&q| q == NO_SET), "k {k}");
             let (mut near, mut chosen) = (Vec::new(), Vec::new());
             for p in &points {
                 let got = c.nearest(p, &centers, k, &mut near, &mut chosen).to_vec();
