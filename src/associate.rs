@@ -44,9 +44,27 @@ impl Scorer {
 
     #[inline]
     fn score(&self, phi: &[f32], mu: &[f32]) -> f32 {
-        let d2: f32 = phi.iter().zip(mu).map(|(a, b)| (a - b) * (a - b)).sum();
-        -d2 * self.half_inv_var + self.offset
+        -sq_dist(phi, mu) * self.half_inv_var + self.offset
     }
+}
+
+/// ‖a − b‖², in blocks of 8 lanes (then the rest): one order of summation for every score.
+#[inline]
+fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ar, br) = (a8.remainder(), b8.remainder());
+    let mut acc = [0f32; 8];
+    for (x, y) in a8.zip(b8) {
+        for l in 0..8 {
+            let d = x[l] - y[l];
+            acc[l] += d * d;
+        }
+    }
+    let mut sum = (acc[0] + acc[4]) + (acc[1] + acc[5]) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for (x, y) in ar.iter().zip(br) {
+        sum += (x - y) * (x - y);
+    }
+    sum
 }
 
 /// One point's result: its assignment and the softmax probability of U among its candidates.
@@ -284,7 +302,48 @@ struct Work {
     near: Vec<(f32, u32)>,
     /// The k nearest, in ascending anchor order.
     chosen: Vec<u32>,
-    scores: Vec<f32>,
+    /// A chunk's scores, competitor-major: row r holds competitor r's score of every point
+    /// of the chunk (−∞ where a point has fewer competitors), so that the softmax runs across
+    /// points, [`LANES`] at a time.
+    rows: Vec<f32>,
+}
+
+/// Points per task of [`associate`] (a multiple of [`LANES`]).
+const CHUNK: usize = 2048;
+
+/// Width of the blocks the softmax runs in.
+const LANES: usize = 8;
+
+/// Scores below the largest by more than this contribute e^−87 or less: a float holds 0.
+const EXP_FLOOR: f32 = -87.0;
+
+/// e^x for x ≤ 0 in every lane (0 below [`EXP_FLOOR`], and for NaN), in a form that compiles to
+/// vector instructions: x = n·ln 2 + r with |r| ≤ ½ ln 2, Cephes' degree-6 polynomial for e^r
+/// (relative error about 1e-7), and 2^n put in the exponent bits.
+fn exp_lanes(x: &[f32; LANES]) -> [f32; LANES] {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5·2^23: adding it rounds to an integer, which sits in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let mut out = [0f32; LANES];
+    for (o, &v) in out.iter_mut().zip(x) {
+        let keep = v >= EXP_FLOOR;
+        let v = v.clamp(EXP_FLOOR, 0.0);
+        let t = v * LOG2E + ROUND;
+        let n = t - ROUND;
+        let r = (v - n * LN2_HI) - n * LN2_LO;
+        let mut p = 1.987_569_1e-4f32;
+        for c in [1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
+            p = p * r + c;
+        }
+        let e = p * r * r + r + 1.0;
+        // n in [−126, 0]: 2^n is a normal float.
+        let bits = (t.to_bits() as i32 - ROUND.to_bits() as i32 + 127) << 23;
+        let scaled = e * f32::from_bits(bits as u32);
+        *o = if keep { scaled } else { 0.0 };
+    }
+    out
 }
 
 /// Associate every point (with embedding `embeddings[i*F..(i+1)*F]`) to a prototype or U,
@@ -315,48 +374,87 @@ pub fn associate(
         .collect();
     let stuff_scorers: Vec<Scorer> = stuff.iter().map(|p| Scorer::new(p, dim)).collect();
     let all: Vec<u32> = (0..n_things as u32).collect();
+    // The means side by side, so that scoring a point reads one array.
+    let pack = |ps: &[Prototype]| -> Vec<f32> { ps.iter().flat_map(|p| p.mu.clone()).collect() };
+    let (thing_mu, stuff_mu) = (pack(things.prototypes), pack(stuff));
+    // Competitors: at most k things, then every stuff class (U is the same for all points).
+    let first_stuff = k.min(n_things);
+    let n_rows = first_stuff + stuff.len();
     out.clear();
-    out.par_extend(points.par_iter().zip(embeddings.par_chunks(dim)).map_init(
-        Work::default,
-        |work, (p, phi)| {
-            let chosen: &[u32] = match &candidates {
-                Some(c) => c.nearest(p, things.centers, k, &mut work.near, &mut work.chosen),
-                None => &all,
-            };
-            work.scores.clear();
-            let mut best = (Assignment::Unknown, unknown_score);
-            for &t in chosen {
-                let s = thing_scorers[t as usize].score(phi, &things.prototypes[t as usize].mu);
-                work.scores.push(s);
-                if s > best.1 {
-                    best = (Assignment::Thing(t), s);
-                }
-            }
-            for (i, (sc, proto)) in stuff_scorers.iter().zip(stuff).enumerate() {
-                let s = sc.score(phi, &proto.mu);
-                work.scores.push(s);
-                if s > best.1 {
-                    best = (Assignment::Stuff(i as u32), s);
-                }
-            }
-            // Softmax of U among the scores; terms below e^−30 of the largest change nothing
-            // a float can hold.
-            let max = work.scores.iter().copied().fold(unknown_score, f32::max);
-            let term = |s: f32| {
-                if s - max < -30.0 {
-                    0.0
-                } else {
-                    (s - max).exp()
-                }
-            };
-            let u = term(unknown_score);
-            let denom = u + work.scores.iter().map(|&s| term(s)).sum::<f32>();
-            Association {
-                assignment: best.0,
-                unknown_prob: u / denom,
-            }
+    out.resize(
+        points.len(),
+        Association {
+            assignment: Assignment::Unknown,
+            unknown_prob: 1.0,
         },
-    ));
+    );
+    out.par_chunks_mut(CHUNK)
+        .zip(points.par_chunks(CHUNK))
+        .zip(embeddings.par_chunks(CHUNK * dim))
+        .for_each_init(Work::default, |work, ((out, pts), emb)| {
+            work.rows.clear();
+            work.rows.resize(n_rows * CHUNK, f32::NEG_INFINITY);
+            let rows = &mut work.rows;
+            // Scores and the argmax, point by point.
+            for (i, ((o, p), phi)) in out
+                .iter_mut()
+                .zip(pts)
+                .zip(emb.chunks_exact(dim))
+                .enumerate()
+            {
+                let chosen: &[u32] = match &candidates {
+                    Some(c) => c.nearest(p, things.centers, k, &mut work.near, &mut work.chosen),
+                    None => &all,
+                };
+                let mut best = (Assignment::Unknown, unknown_score);
+                for (r, &t) in chosen.iter().enumerate() {
+                    let t = t as usize;
+                    let v = thing_scorers[t].score(phi, &thing_mu[t * dim..(t + 1) * dim]);
+                    rows[r * CHUNK + i] = v;
+                    if v > best.1 {
+                        best = (Assignment::Thing(t as u32), v);
+                    }
+                }
+                for (s, (sc, mu)) in stuff_scorers
+                    .iter()
+                    .zip(stuff_mu.chunks_exact(dim))
+                    .enumerate()
+                {
+                    let v = sc.score(phi, mu);
+                    rows[(first_stuff + s) * CHUNK + i] = v;
+                    if v > best.1 {
+                        best = (Assignment::Stuff(s as u32), v);
+                    }
+                }
+                o.assignment = best.0;
+            }
+            // The softmax probability of U, across points.
+            for (b, block) in out.chunks_mut(LANES).enumerate() {
+                let lane = |r: usize| -> &[f32; LANES] {
+                    rows[r * CHUNK + b * LANES..][..LANES]
+                        .try_into()
+                        .expect("LANES floats")
+                };
+                let mut max = [unknown_score; LANES];
+                for r in 0..n_rows {
+                    for (m, &v) in max.iter_mut().zip(lane(r)) {
+                        *m = if v > *m { v } else { *m };
+                    }
+                }
+                let u = exp_lanes(&max.map(|m| unknown_score - m));
+                let mut denom = u;
+                for r in 0..n_rows {
+                    let row = lane(r);
+                    let e = exp_lanes(&std::array::from_fn(|l| row[l] - max[l]));
+                    for (d, e) in denom.iter_mut().zip(e) {
+                        *d += e;
+                    }
+                }
+                for (l, o) in block.iter_mut().enumerate() {
+                    o.unknown_prob = u[l] / denom[l];
+                }
+            }
+        });
 }
 
 #[cfg(test)]
@@ -431,6 +529,24 @@ mod tests {
                 assert!((out[i].unknown_prob - want).abs() < 1e-6, "point {i}");
             }
         }
+    }
+
+    #[test]
+    fn exp_lanes_is_exp_to_a_few_ulp() {
+        let mut worst = 0f64;
+        for i in 0..87_000 {
+            let x = (-(i as f64) * 1e-3) as f32;
+            let got = exp_lanes(&[x; LANES]);
+            let want = (x as f64).exp();
+            worst = worst.max((got[0] as f64 - want).abs() / want);
+            assert!(got.iter().all(|&g| g == got[0]));
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        let mut edge = [0f32; LANES];
+        edge[1] = f32::NEG_INFINITY;
+        edge[2] = f32::NAN;
+        edge[3] = EXP_FLOOR - 1.0;
+        assert_eq!(exp_lanes(&edge)[..4], [1.0, 0.0, 0.0, 0.0]);
     }
 
     #[test]
