@@ -7,12 +7,26 @@
 use rayon::prelude::*;
 
 use crate::config::ModelConfig;
-use crate::interp::{axis_weights, grid_coord};
+use crate::interp::grid_coord;
 use crate::sweep::Pose;
 
 /// Number of floats of the BEV input of `cfg`.
 pub fn input_len(cfg: &ModelConfig) -> usize {
     cfg.input_channels() * cfg.grid_h() * cfg.grid_w()
+}
+
+/// [`axis_weights`] for a coordinate of a point inside the region (u ≥ −½), without branches:
+/// the same indices and weights, except that an index outside `0..n` comes back clamped into
+/// it with weight 0 (so adding it changes nothing).
+#[inline(always)]
+fn inside_weights(u: f32, n: usize) -> [(usize, f32); 2] {
+    // u + 1 > 0, so truncation is the floor.
+    let i0 = (u + 1.0) as i32 - 1;
+    let f = u - i0 as f32;
+    let last = n as i32 - 1;
+    let w0 = if i0 >= 0 { 1.0 - f } else { 0.0 };
+    let w1 = if i0 < last { f } else { 0.0 };
+    [(i0.max(0) as usize, w0), ((i0 + 1).min(last) as usize, w1)]
 }
 
 /// Splat one sweep's points (already in the newest sensor frame) into `out`, a Z×H×W block,
@@ -28,25 +42,26 @@ unsafe fn splat_band(
 ) {
     let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
     let (v, vz) = (cfg.voxel_size, cfg.z_step());
+    let all_rows = rows == (0..h);
     for p in points {
         if !cfg.roi.contains(p) {
             continue;
         }
-        let ys = axis_weights(grid_coord(p[1], cfg.roi.y[0], v), h);
-        if !ys.iter().any(|&(yi, wy)| wy != 0.0 && rows.contains(&yi)) {
+        let ys = inside_weights(grid_coord(p[1], cfg.roi.y[0], v), h);
+        if !all_rows && !ys.iter().any(|&(yi, wy)| wy != 0.0 && rows.contains(&yi)) {
             continue;
         }
-        let xs = axis_weights(grid_coord(p[0], cfg.roi.x[0], v), w);
-        let zs = axis_weights(grid_coord(p[2], cfg.roi.z[0], vz), z);
+        let xs = inside_weights(grid_coord(p[0], cfg.roi.x[0], v), w);
+        let zs = inside_weights(grid_coord(p[2], cfg.roi.z[0], vz), z);
         for (yi, wy) in ys {
-            if !rows.contains(&yi) {
+            if !all_rows && !rows.contains(&yi) {
                 continue;
             }
             for (zi, wz) in zs {
                 let row = (zi * h + yi) * w;
                 let wzy = wz * wy;
                 for (xi, wx) in xs {
-                    // SAFETY: zi < z, yi < h, xi < w (axis_weights clamps indices), and row
+                    // SAFETY: zi < z, yi < h, xi < w (inside_weights clamps indices), and row
                     // yi is in this task's band.
                     unsafe { *out.add(row + xi) += wzy * wx };
                 }
@@ -117,6 +132,7 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::interp::axis_weights;
 
     fn grid(cfg: &ModelConfig, pts: &[[f32; 3]]) -> Vec<f32> {
         let mut out = vec![0.0; input_len(cfg)];
