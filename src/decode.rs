@@ -243,22 +243,20 @@ pub fn point_embeddings(
                 let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
                 let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
                 let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], cfg.z_step()), z);
+                // All 8 corners, always in range (a weight may be 0).
                 let mut corners = [(0usize, 0f32); 8];
-                let mut nc = 0;
+                let mut at = 0;
                 for (yi, wy) in ys {
                     for (xi, wx) in xs {
                         for (zi, wz) in zs {
-                            let wgt = wy * wx * wz;
-                            if wgt != 0.0 {
-                                corners[nc] = ((yi * w + xi) * c + zi * f, wgt);
-                                nc += 1;
-                            }
+                            corners[at] = ((yi * w + xi) * c + zi * f, wy * wx * wz);
+                            at += 1;
                         }
                     }
                 }
                 for (b, d) in dst.chunks_mut(8).enumerate() {
                     let mut acc = [0f32; 8];
-                    for &(at, wgt) in &corners[..nc] {
+                    for &(at, wgt) in &corners {
                         let src = &point_hwc[at + 8 * b..][..d.len()];
                         if let Ok(src) = <&[f32; 8]>::try_from(src) {
                             for k in 0..8 {
