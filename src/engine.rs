@@ -299,14 +299,19 @@ impl Session {
             .collect();
         // Points of the newest sweep inside the region: the ones that get a label.
         let fr = &mut self.frame;
-        fr.pts.clear();
-        fr.idx.clear();
+        // Written without a branch: every point is stored, and the count moves past it when it
+        // is inside.
+        let n = newest.points.len();
+        fr.pts.resize(n, [0.0; 3]);
+        fr.idx.resize(n, 0);
+        let mut kept = 0;
         for (p, i) in newest.points.iter().zip(&newest.input_index) {
-            if cfg.roi.contains(*p) {
-                fr.pts.push(*p);
-                fr.idx.push(*i);
-            }
+            fr.pts[kept] = *p;
+            fr.idx[kept] = *i;
+            kept += usize::from(cfg.roi.contains(*p));
         }
+        fr.pts.truncate(kept);
+        fr.idx.truncate(kept);
         decode::to_hwc(&raw.point, f * cfg.z_bins, h * w, &mut fr.point_hwc);
         decode::point_embeddings(cfg, &fr.point_hwc, &fr.pts, &mut fr.emb);
         let t_dec = Instant::now();
