@@ -86,6 +86,8 @@ pub fn dbscan(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Resu
 pub struct Dbscan {
     /// (cell, original index) of every point, sorted.
     order: Vec<([i64; 3], u32)>,
+    /// (packed cell, original index): what is sorted when the cells pack into a u64.
+    keys: Vec<(u64, u32)>,
     /// The features in sorted order.
     sorted: Vec<f32>,
     /// Non-empty cells: (cell, first sorted position); one extra entry closes the last one.
@@ -144,16 +146,54 @@ impl Dbscan {
         // whatever the rounding of their coordinates.
         let side = eps as f64 * (1.0 + 1e-6) / REACH as f64;
         let axes = grid_axes(features, dim);
+        // ⌊x⌋ without a libm call; exact (f64 holds every i64 that a coordinate / side can be
+        // here, and saturation far outside only merges cells no point reaches).
+        let floor = |x: f64| {
+            let t = x as i64;
+            t - i64::from((t as f64) > x)
+        };
         self.order.clear();
         self.order
             .par_extend(features.par_chunks_exact(dim).enumerate().map(|(i, p)| {
                 let mut c = [0i64; 3];
                 for (ck, &k) in c.iter_mut().zip(&axes) {
-                    *ck = (p[k] as f64 / side).floor() as i64;
+                    *ck = floor(p[k] as f64 / side);
                 }
                 (c, i as u32)
             }));
-        self.order.par_sort_unstable();
+        // Sorting 16-byte (key, index) pairs is faster than 32-byte ([i64; 3], index) ones:
+        // where each axis spans fewer than 2^21 cells, the cell packs into one u64 whose order
+        // is the cells' lexicographic order.
+        let (lo, hi) = self.order.iter().fold(
+            ([i64::MAX; 3], [i64::MIN; 3]),
+            |(mut lo, mut hi), (c, _)| {
+                for a in 0..3 {
+                    lo[a] = lo[a].min(c[a]);
+                    hi[a] = hi[a].max(c[a]);
+                }
+                (lo, hi)
+            },
+        );
+        const BITS: u32 = 21;
+        let fits = (0..3).all(|a| hi[a].checked_sub(lo[a]).is_some_and(|s| s < 1 << BITS));
+        if fits {
+            let pack =
+                |c: &[i64; 3]| (0..3).fold(0u64, |key, a| (key << BITS) | (c[a] - lo[a]) as u64);
+            self.keys.clear();
+            self.keys
+                .par_extend(self.order.par_iter().map(|(c, i)| (pack(c), *i)));
+            self.keys.par_sort_unstable();
+            let mask = (1u64 << BITS) - 1;
+            self.order
+                .par_iter_mut()
+                .zip(self.keys.par_iter())
+                .for_each(|(o, &(key, i))| {
+                    let at = |a: usize| lo[a] + ((key >> (BITS * (2 - a as u32))) & mask) as i64;
+                    *o = ([at(0), at(1), at(2)], i);
+                });
+        } else {
+            self.order.par_sort_unstable();
+        }
         let stride = padded(dim);
         self.sorted.resize(self.order.len() * stride, 0.0);
         self.sorted
@@ -669,6 +709,28 @@ mod tests {
                 "dim {dim}: degenerate case"
             );
         }
+    }
+
+    #[test]
+    fn cells_too_spread_to_pack_into_one_key_sort_the_long_way() {
+        // Half the blobs 10^5 away on x: at eps / 2 = 0.025 that is 4·10^6 cells > 2^21.
+        let mut seed = 7;
+        let mut f = Vec::new();
+        for i in 0..400 {
+            let far = if i % 2 == 0 { 1e5 } else { 0.0 };
+            let centre = (i % 5) as f32 * 0.2;
+            for k in 0..3 {
+                let v = if i % 4 == 1 {
+                    lcg(&mut seed)
+                } else {
+                    centre + 0.05 * lcg(&mut seed)
+                };
+                f.push(if k == 0 { v + far } else { v });
+            }
+        }
+        let got = dbscan(&f, 3, 0.05, 4).unwrap();
+        assert_eq!(got, reference(&f, 3, 0.05, 4));
+        assert!(got.contains(&NOISE) && got.iter().any(|&l| l > 4));
     }
 
     #[test]
