@@ -44,16 +44,27 @@ fn padded(dim: usize) -> usize {
     dim.div_ceil(8) * 8
 }
 
-/// Squared distance of two padded points.
+/// Squared distance of two padded points. The lanes are summed as a tree (a short chain of
+/// dependent adds), and two blocks, the padding of dimensions 9 to 16 (eq. (2)'s 3 + 8), get a
+/// loop the compiler unrolls.
+#[inline]
 fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; 8];
-    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+    fn block(acc: &mut [f32; 8], x: &[f32], y: &[f32]) {
         for k in 0..8 {
             let d = x[k] - y[k];
             acc[k] += d * d;
         }
     }
-    acc.iter().sum()
+    let mut acc = [0f32; 8];
+    if let (Ok(x), Ok(y)) = (<&[f32; 16]>::try_from(a), <&[f32; 16]>::try_from(b)) {
+        block(&mut acc, &x[..8], &y[..8]);
+        block(&mut acc, &x[8..], &y[8..]);
+    } else {
+        for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+            block(&mut acc, x, y);
+        }
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
 }
 
 /// Squared distance between two boxes (lo, hi) of padded points: 0 where they overlap, and
@@ -355,34 +366,48 @@ impl Dbscan {
         boxes
             .par_chunks_mut(2 * stride)
             .enumerate()
-            .map(|(ci, bx)| {
-                let (points, _) = self.cell(ci);
-                let (lo, hi) = bx.split_at_mut(stride);
-                lo.fill(f32::INFINITY);
-                hi.fill(f32::NEG_INFINITY);
-                let mut rep = NO_CORE;
-                for i in points.clone().filter(|&i| self.core[i].load(Relaxed)) {
-                    if rep == NO_CORE {
-                        rep = i as u32;
+            .map_init(
+                || (Vec::new(), Vec::new()),
+                |(pending, stack): &mut (Vec<usize>, Vec<usize>), (ci, bx)| {
+                    let (points, _) = self.cell(ci);
+                    let (lo, hi) = bx.split_at_mut(stride);
+                    lo.fill(f32::INFINITY);
+                    hi.fill(f32::NEG_INFINITY);
+                    pending.clear();
+                    pending.extend(points.clone().filter(|&i| self.core[i].load(Relaxed)));
+                    let rep = pending.first().map_or(NO_CORE, |&i| i as u32);
+                    for &i in pending.iter() {
+                        let p = self.point(dim, i);
+                        for k in 0..stride {
+                            lo[k] = lo[k].min(p[k]);
+                            hi[k] = hi[k].max(p[k]);
+                        }
                     }
-                    let p = self.point(dim, i);
-                    for k in 0..stride {
-                        lo[k] = lo[k].min(p[k]);
-                        hi[k] = hi[k].max(p[k]);
+                    // The cell's components by search: every core reached leaves `pending`,
+                    // so a cell that is one component is about one pass over its cores. Only
+                    // this task touches them here, so each hangs straight under its seed.
+                    let mut components = 0;
+                    while let Some(seed) = pending.pop() {
+                        components += 1;
+                        stack.push(seed);
+                        while let Some(q) = stack.pop() {
+                            let pq = self.point(dim, q);
+                            let mut k = 0;
+                            while k < pending.len() {
+                                let j = pending[k];
+                                if sq_dist(pq, self.point(dim, j)) <= eps2 {
+                                    self.parent[j].store(seed as u32, Relaxed);
+                                    stack.push(j);
+                                    pending.swap_remove(k);
+                                } else {
+                                    k += 1;
+                                }
+                            }
+                        }
                     }
-                }
-                // Only this task touches the cell's cores here.
-                for i in points.clone().filter(|&i| self.core[i].load(Relaxed)) {
-                    self.link(dim, eps2, i, i + 1..points.end, false);
-                }
-                let whole = rep != NO_CORE && {
-                    let r = self.find(rep);
-                    points
-                        .clone()
-                        .all(|i| !self.core[i].load(Relaxed) || self.find(i as u32) == r)
-                };
-                (rep, whole)
-            })
+                    (rep, components == 1)
+                },
+            )
             .collect_into_vec(&mut state);
         let cell_box = |c: usize| boxes[c * 2 * stride..(c + 1) * 2 * stride].split_at(stride);
         (0..cells).into_par_iter().for_each(|ci| {
