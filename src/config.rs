@@ -39,13 +39,12 @@ pub struct Roi {
 
 impl Roi {
     pub fn contains(&self, p: [f32; 3]) -> bool {
-        // `&`, not `&&`: six compares without a branch between them.
-        (p[0] >= self.x[0])
-            & (p[0] < self.x[1])
-            & (p[1] >= self.y[0])
-            & (p[1] < self.y[1])
-            & (p[2] >= self.z[0])
-            & (p[2] < self.z[1])
+        p[0] >= self.x[0]
+            && p[0] < self.x[1]
+            && p[1] >= self.y[0]
+            && p[1] < self.y[1]
+            && p[2] >= self.z[0]
+            && p[2] < self.z[1]
     }
 }
 
