@@ -302,15 +302,20 @@ impl Dbscan {
             let (points, runs) = self.cell(ci);
             for i in points {
                 let p = self.point(dim, i);
+                // Counted without a branch per neighbour, and checked every 8 (a few more
+                // distances than needed, against a mispredicted branch at each).
                 let mut count = 0;
                 'search: for &(lo, hi) in runs {
-                    for j in lo as usize..hi as usize {
-                        if sq_dist(p, self.point(dim, j)) <= eps2 {
-                            count += 1;
-                            if count >= min_points {
-                                break 'search;
-                            }
+                    let (mut j, hi) = (lo as usize, hi as usize);
+                    while j < hi {
+                        let end = (j + 8).min(hi);
+                        for q in j..end {
+                            count += usize::from(sq_dist(p, self.point(dim, q)) <= eps2);
                         }
+                        if count >= min_points {
+                            break 'search;
+                        }
+                        j = end;
                     }
                 }
                 self.core[i].store(count >= min_points, Relaxed);
