@@ -13,8 +13,8 @@
 //! pads each point with zeros to whole 8-float blocks, so a distance is a few vector
 //! operations. Work runs per cell on rayon: core flags (each count stops at `min_points`),
 //! core–core unions on a lock-free union-find (the distance is tested first, so only neighbours
-//! touch it), border points. Unions go inside each cell first, then across pairs of cells, and
-//! a pair is skipped when the boxes around the two cells' cores (in all dimensions) lie more
+//! touch it), border points. Unions go inside each cell first (a search over its cores that
+//! takes each out of the list once reached), then across pairs of cells, and a pair is skipped when the boxes around the two cells' cores (in all dimensions) lie more
 //! than eps apart, or when each cell's cores are one component and the two are the same one:
 //! on eq. (2)'s features, where objects side by side differ in their embeddings, that halves
 //! the time of the union step. A [`Dbscan`] keeps its buffers from call to call.
