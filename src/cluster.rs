@@ -14,10 +14,11 @@
 //! operations. Work runs per cell on rayon: core flags (each count stops at `min_points`),
 //! core–core unions on a lock-free union-find (the distance is tested first, so only neighbours
 //! touch it), border points. Unions go inside each cell first (a search over its cores that
-//! takes each out of the list once reached), then across pairs of cells, and a pair is skipped when the boxes around the two cells' cores (in all dimensions) lie more
-//! than eps apart, or when each cell's cores are one component and the two are the same one:
-//! on eq. (2)'s features, where objects side by side differ in their embeddings, that halves
-//! the time of the union step. A [`Dbscan`] keeps its buffers from call to call.
+//! takes each out of the list once reached), then across pairs of cells, and a pair is skipped
+//! when the boxes around the two cells' cores (in all dimensions) lie more than eps apart, or
+//! when each cell's cores are one component and the two are the same one: on eq. (2)'s
+//! features, where objects side by side differ in their embeddings, that halves the time of the
+//! union step. A [`Dbscan`] keeps its buffers from call to call.
 //!
 //! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
 //! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
@@ -28,6 +29,7 @@ use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU32, Ordering::Relaxed};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::interp::floor;
 
 /// Largest feature dimension [`dbscan`] accepts (3 + an embedding of up to 29).
 pub const MAX_DIM: usize = 32;
@@ -157,12 +159,6 @@ impl Dbscan {
         // whatever the rounding of their coordinates.
         let side = eps as f64 * (1.0 + 1e-6) / REACH as f64;
         let axes = grid_axes(features, dim);
-        // ⌊x⌋ without a libm call; exact (f64 holds every i64 that a coordinate / side can be
-        // here, and saturation far outside only merges cells no point reaches).
-        let floor = |x: f64| {
-            let t = x as i64;
-            t - i64::from((t as f64) > x)
-        };
         self.order.clear();
         self.order
             .par_extend(features.par_chunks_exact(dim).enumerate().map(|(i, p)| {

@@ -6,7 +6,7 @@
 /// weights `(1 − f, f)`. Indices outside `0..n` get weight 0 (index clamped, so always valid).
 #[inline]
 pub fn axis_weights(u: f32, n: usize) -> [(usize, f32); 2] {
-    let i0 = floor(u);
+    let i0 = floor(u as f64);
     let f = u - i0 as f32;
     let cell = |i: i64, w: f32| {
         if i >= 0 && (i as usize) < n {
@@ -19,15 +19,12 @@ pub fn axis_weights(u: f32, n: usize) -> [(usize, f32); 2] {
 }
 
 /// ⌊u⌋ without a libm call (baseline x86-64 has no rounding instruction): truncate, then step
-/// down for negative non-integers. Saturates far outside the i64 range; NaN gives 0.
+/// down for negative non-integers. The same value as `u.floor() as i64`: saturating far outside
+/// the i64 range, 0 for NaN. (An f32 converts to f64 exactly.)
 #[inline]
-pub fn floor(u: f32) -> i64 {
+pub fn floor(u: f64) -> i64 {
     let t = u as i64;
-    if (t as f32) > u {
-        t - 1
-    } else {
-        t
-    }
+    t.saturating_sub(i64::from((t as f64) > u))
 }
 
 /// Like [`axis_weights`] after clamping `u` to the centres `[0, n − 1]`: the weights always sum
@@ -65,7 +62,31 @@ mod tests {
         let [(i0, w0), (_, w1)] = axis_weights_clamped(12.0, 10);
         assert_eq!((i0, w0, w1), (9, 1.0, 0.0));
         assert!((grid_coord(0.375, 0.0, 0.25) - 1.0).abs() < 1e-6);
-        for u in [-2.5f32, -2.0, -0.25, -0.0, 0.0, 0.75, 3.0, 1e7, -1e7] {
+        for u in [
+            -2.5f32,
+            -2.0,
+            -0.25,
+            -0.0,
+            0.0,
+            0.75,
+            3.0,
+            1e7,
+            -1e7,
+            1e30,
+            -1e30,
+            f32::NAN,
+        ] {
+            assert_eq!(floor(u as f64), u.floor() as i64, "{u}");
+        }
+        for u in [
+            -2.5e300,
+            -9.3e18,
+            -0.5,
+            0.5,
+            9.3e18,
+            2.5e300,
+            f64::NEG_INFINITY,
+        ] {
             assert_eq!(floor(u), u.floor() as i64, "{u}");
         }
     }
