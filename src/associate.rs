@@ -8,6 +8,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::decode::Prototype;
+use crate::lanes::sq_dist;
 
 /// Where a point went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -46,25 +47,6 @@ impl Scorer {
     fn score(&self, phi: &[f32], mu: &[f32]) -> f32 {
         -sq_dist(phi, mu) * self.half_inv_var + self.offset
     }
-}
-
-/// ‖a − b‖², in blocks of 8 lanes (then the rest): one order of summation for every score.
-#[inline]
-fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
-    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ar, br) = (a8.remainder(), b8.remainder());
-    let mut acc = [0f32; 8];
-    for (x, y) in a8.zip(b8) {
-        for l in 0..8 {
-            let d = x[l] - y[l];
-            acc[l] += d * d;
-        }
-    }
-    let mut sum = (acc[0] + acc[4]) + (acc[1] + acc[5]) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-    for (x, y) in ar.iter().zip(br) {
-        sum += (x - y) * (x - y);
-    }
-    sum
 }
 
 /// One point's result: its assignment and the softmax probability of U among its candidates.

@@ -30,6 +30,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::interp::floor;
+use crate::lanes::sq_dist;
 
 /// Largest feature dimension [`dbscan`] accepts (3 + an embedding of up to 29).
 pub const MAX_DIM: usize = 32;
@@ -44,29 +45,6 @@ const NO_CORE: u32 = u32::MAX;
 /// blocks, so that a distance is a few full-width vector operations.
 fn padded(dim: usize) -> usize {
     dim.div_ceil(8) * 8
-}
-
-/// Squared distance of two padded points. The lanes are summed as a tree (a short chain of
-/// dependent adds), and two blocks, the padding of dimensions 9 to 16 (eq. (2)'s 3 + 8), get a
-/// loop the compiler unrolls.
-#[inline]
-fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
-    fn block(acc: &mut [f32; 8], x: &[f32], y: &[f32]) {
-        for k in 0..8 {
-            let d = x[k] - y[k];
-            acc[k] += d * d;
-        }
-    }
-    let mut acc = [0f32; 8];
-    if let (Ok(x), Ok(y)) = (<&[f32; 16]>::try_from(a), <&[f32; 16]>::try_from(b)) {
-        block(&mut acc, &x[..8], &y[..8]);
-        block(&mut acc, &x[8..], &y[8..]);
-    } else {
-        for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
-            block(&mut acc, x, y);
-        }
-    }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
 }
 
 /// Squared distance between two boxes (lo, hi) of padded points: 0 where they overlap, and

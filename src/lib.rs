@@ -41,6 +41,7 @@ pub mod sweep;
 
 pub mod bev;
 pub mod interp;
+mod lanes;
 
 pub mod network;
 
