@@ -29,21 +29,34 @@ fn inside_weights(u: f32, n: usize) -> [(usize, f32); 2] {
     [(i0.max(0) as usize, w0), ((i0 + 1).min(last) as usize, w1)]
 }
 
-/// Splat one sweep's points (already in the newest sensor frame) into `out`, a Z×H×W block,
-/// writing only grid rows `rows` (so that tasks on disjoint row bands can share the block).
+/// Splat one sweep's points, moved into the newest sensor frame by `to_newest` (the top three
+/// rows of the transform; `None` for none), into `out`, a Z×H×W block, writing only grid rows
+/// `rows` (so that tasks on disjoint row bands can share the block).
 ///
 /// # Safety
 /// `out` must point to a Z×H×W block that no other task writes in rows `rows`.
 unsafe fn splat_band(
     cfg: &ModelConfig,
-    points: impl Iterator<Item = [f32; 3]>,
+    points: &[[f32; 3]],
+    to_newest: Option<&[[f32; 4]; 3]>,
     out: *mut f32,
     rows: std::ops::Range<usize>,
 ) {
     let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
     let (v, vz) = (cfg.voxel_size, cfg.z_step());
     let all_rows = rows == (0..h);
-    for p in points {
+    let row_of = |m: &[f32; 4], q: &[f32; 3]| m[0] * q[0] + m[1] * q[1] + m[2] * q[2] + m[3];
+    for q in points {
+        let y = to_newest.map_or(q[1], |m| row_of(&m[1], q));
+        // A point reaches rows ⌊u⌋ and ⌊u⌋ + 1 only: one outside the band is passed over
+        // before the rest of its transform (the exact test per row follows).
+        if !all_rows {
+            let u = grid_coord(y, cfg.roi.y[0], v);
+            if !(u >= rows.start as f32 - 1.0 && u < rows.end as f32) {
+                continue;
+            }
+        }
+        let p = to_newest.map_or(*q, |m| [row_of(&m[0], q), y, row_of(&m[2], q)]);
         if !cfg.roi.contains(p) {
             continue;
         }
@@ -108,13 +121,10 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
         // bands of a shared sweep are disjoint.
         unsafe {
             if to_newest == Pose::IDENTITY {
-                splat_band(cfg, points.iter().copied(), dst, rows);
+                splat_band(cfg, points, None, dst, rows);
             } else {
-                let m = to_newest.m.map(|r| r.map(|v| v as f32));
-                let apply = |p: &[f32; 3]| {
-                    [0, 1, 2].map(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3])
-                };
-                splat_band(cfg, points.iter().map(apply), dst, rows);
+                let m: [[f32; 4]; 3] = std::array::from_fn(|i| to_newest.m[i].map(|v| v as f32));
+                splat_band(cfg, points, Some(&m), dst, rows);
             }
         }
     };
