@@ -77,8 +77,10 @@ pub fn dbscan(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Resu
 pub struct Dbscan {
     /// (cell, original index) of every point, sorted.
     order: Vec<([i64; 3], u32)>,
-    /// (packed cell, original index): what is sorted when the cells pack into a u64.
+    /// (packed cell, original index): what is sorted when the cells pack into a u64, and the
+    /// radix sort's second buffer.
     keys: Vec<(u64, u32)>,
+    keys_tmp: Vec<(u64, u32)>,
     /// The features in sorted order.
     sorted: Vec<f32>,
     /// Non-empty cells: (cell, first sorted position); one extra entry closes the last one.
@@ -146,9 +148,9 @@ impl Dbscan {
                 }
                 (c, i as u32)
             }));
-        // Sorting 16-byte (key, index) pairs is faster than 32-byte ([i64; 3], index) ones:
-        // where each axis spans fewer than 2^21 cells, the cell packs into one u64 whose order
-        // is the cells' lexicographic order.
+        // Where the three axes' spans need at most 63 bits together, each cell packs into one
+        // u64 whose order is the cells' lexicographic order, and the (key, index) pairs sort by
+        // radix; the 32-byte ([i64; 3], index) sort stays for the rest.
         let (lo, hi) = self.order.iter().fold(
             ([i64::MAX; 3], [i64::MIN; 3]),
             |(mut lo, mut hi), (c, _)| {
@@ -159,22 +161,27 @@ impl Dbscan {
                 (lo, hi)
             },
         );
-        const BITS: u32 = 21;
-        let fits = (0..3).all(|a| hi[a].checked_sub(lo[a]).is_some_and(|s| s < 1 << BITS));
-        if fits {
+        let bits = [0, 1, 2].map(|a| {
+            hi[a]
+                .checked_sub(lo[a])
+                .map_or(u64::BITS, |s| u64::BITS - (s as u64).leading_zeros())
+        });
+        if bits.iter().sum::<u32>() <= 63 {
             let pack =
-                |c: &[i64; 3]| (0..3).fold(0u64, |key, a| (key << BITS) | (c[a] - lo[a]) as u64);
+                |c: &[i64; 3]| (0..3).fold(0u64, |key, a| (key << bits[a]) | (c[a] - lo[a]) as u64);
             self.keys.clear();
             self.keys
                 .par_extend(self.order.par_iter().map(|(c, i)| (pack(c), *i)));
-            self.keys.par_sort_unstable();
-            let mask = (1u64 << BITS) - 1;
+            radix_sort(&mut self.keys, &mut self.keys_tmp, bits.iter().sum());
             self.order
                 .par_iter_mut()
                 .zip(self.keys.par_iter())
                 .for_each(|(o, &(key, i))| {
-                    let at = |a: usize| lo[a] + ((key >> (BITS * (2 - a as u32))) & mask) as i64;
-                    *o = ([at(0), at(1), at(2)], i);
+                    let field = |a: usize| {
+                        let shift: u32 = bits[a + 1..].iter().sum();
+                        lo[a] + ((key >> shift) & ((1u64 << bits[a]) - 1)) as i64
+                    };
+                    *o = ([field(0), field(1), field(2)], i);
                 });
         } else {
             self.order.par_sort_unstable();
@@ -540,6 +547,33 @@ impl Dbscan {
     }
 }
 
+/// Sort (key, index) pairs by the low `bits` bits of the key, stably (least significant digit
+/// first, 11 bits a pass): pairs built in index order come out ordered by (key, index).
+fn radix_sort(keys: &mut Vec<(u64, u32)>, tmp: &mut Vec<(u64, u32)>, bits: u32) {
+    const DIGIT: u32 = 11;
+    let mut counts = [0usize; 1 << DIGIT];
+    tmp.resize(keys.len(), (0, 0));
+    let mut shift = 0;
+    while shift < bits {
+        let digit = |k: u64| ((k >> shift) & ((1 << DIGIT) - 1)) as usize;
+        counts.fill(0);
+        for &(k, _) in keys.iter() {
+            counts[digit(k)] += 1;
+        }
+        let mut at = 0;
+        for c in counts.iter_mut() {
+            (*c, at) = (at, at + *c);
+        }
+        for &e in keys.iter() {
+            let d = digit(e.0);
+            tmp[counts[d]] = e;
+            counts[d] += 1;
+        }
+        std::mem::swap(keys, tmp);
+        shift += DIGIT;
+    }
+}
+
 /// The (up to) three coordinates with the widest spread: the grid over them separates the most
 /// points (the metric axes for a trained model's features; embedding axes where they spread
 /// more, as with random weights).
@@ -716,8 +750,29 @@ mod tests {
     }
 
     #[test]
+    fn radix_sort_orders_by_key_then_index() {
+        let mut x = 17u64;
+        for (n, bits) in [(0, 5), (1, 0), (1000, 7), (5000, 20), (3000, 63)] {
+            // At 7 bits, 1000 keys hold many ties, which must stay in index order.
+            let mut keys: Vec<(u64, u32)> = (0..n)
+                .map(|i| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((x >> 1) & ((1u64 << bits) - 1), i as u32)
+                })
+                .collect();
+            let mut want = keys.clone();
+            want.sort_unstable();
+            radix_sort(&mut keys, &mut Vec::new(), bits);
+            assert_eq!(keys, want, "{n} keys of {bits} bits");
+        }
+    }
+
+    #[test]
     fn cells_too_spread_to_pack_into_one_key_sort_the_long_way() {
-        // Half the blobs 10^5 away on x: at eps / 2 = 0.025 that is 4·10^6 cells > 2^21.
+        // Half the blobs 10^5 away on every axis: at eps / 2 = 0.025 that is 4·10^6 cells
+        // (22 bits) per axis, 66 bits for a key.
         let mut seed = 7;
         let mut f = Vec::new();
         for i in 0..400 {
@@ -729,7 +784,7 @@ mod tests {
                 } else {
                     centre + 0.05 * lcg(&mut seed)
                 };
-                f.push(if k == 0 { v + far } else { v });
+                f.push(v + far * (k + 1) as f32);
             }
         }
         let got = dbscan(&f, 3, 0.05, 4).unwrap();
