@@ -438,14 +438,38 @@ impl Dbscan {
         a: std::ops::Range<usize>,
         b: std::ops::Range<usize>,
         b_box: (&[f32], &[f32]),
-        whole: bool,
+        mut whole: bool,
     ) {
+        if !whole {
+            // Unions elsewhere may have made each side one component by now (a look that
+            // is out of date only says no): then both in the same one need nothing, and two
+            // need one edge. Finds cost far less than the side-by-side distances.
+            match (self.one_component(a.clone()), self.one_component(b.clone())) {
+                (Some(ra), Some(rb)) if ra == rb => return,
+                (Some(_), Some(_)) => whole = true,
+                _ => {}
+            }
+        }
         for i in a.filter(|&i| self.core[i].load(Relaxed)) {
             let p = self.point(dim, i);
             if box_gap2((p, p), b_box) <= eps2 && self.link(dim, eps2, i, b.clone(), whole) {
                 return;
             }
         }
+    }
+
+    /// The root of the cores at positions `points` when a look finds them all under one (they
+    /// stay connected whatever other threads link), else None.
+    fn one_component(&self, points: std::ops::Range<usize>) -> Option<u32> {
+        let mut root = None;
+        for i in points.filter(|&i| self.core[i].load(Relaxed)) {
+            let r = self.find(i as u32);
+            if root.is_some_and(|x| x != r) {
+                return None;
+            }
+            root = Some(r);
+        }
+        root
     }
 
     /// Union core `i` with the cores of positions `b` within eps. With `first`, stop at the
@@ -790,6 +814,34 @@ mod tests {
         let got = dbscan(&f, 3, 0.05, 4).unwrap();
         assert_eq!(got, reference(&f, 3, 0.05, 4));
         assert!(got.contains(&NOISE) && got.iter().any(|&l| l > 4));
+    }
+
+    #[test]
+    fn a_cell_made_one_component_by_a_neighbour_still_links_the_next() {
+        // dim 4, eps 1, grid over x, y, z (the far blobs give them the widest spread), cells of
+        // side 0.5. Cell A = (0, 0, 0) holds two blobs apart in w (two components); the chain
+        // in cell (1, 0, 0) joins them; blob B in cell (1, 1, 0) touches only the first of
+        // them. A meets the chain's cell before B's, so when it meets B it is one component,
+        // B is another, and one edge must still link them.
+        let mut f: Vec<f32> = Vec::new();
+        let mut blob = |c: [f32; 4]| {
+            for i in 0..5 {
+                let d = 0.002 * i as f32;
+                f.extend_from_slice(&[c[0] + d, c[1] - d, c[2] + d, c[3] - d]);
+            }
+        };
+        blob([0.4, 0.4, 0.1, 0.0]); // a1
+        blob([0.2, 0.2, 0.2, 3.0]); // a2
+        blob([0.6, 0.6, 0.1, -0.6]); // B
+        blob([60.0, 60.0, 60.0, 0.0]);
+        blob([-60.0, -60.0, -60.0, 0.0]);
+        for w in [0.7, 1.4, 2.1, 2.8] {
+            f.extend_from_slice(&[0.7, 0.1, 0.1, w]);
+        }
+        let got = dbscan(&f, 4, 1.0, 3).unwrap();
+        assert_eq!(got, reference(&f, 4, 1.0, 3));
+        assert_eq!(got[0], got[10], "B joins a1's cluster");
+        assert_eq!(got[0], got[5], "the chain joins a1 and a2");
     }
 
     #[test]
