@@ -1,12 +1,14 @@
 //! The CPU convolution the network runs on, in place of candle 0.11's (which reaches a quarter of
 //! its own matmul speed here, and whose input gradient goes through a naive transposed conv).
 //!
-//! Forward: a direct convolution on NCHW tensors. Weights are packed once per layer as
-//! `[cout / 6][cin][ky][kx][6]`; the input is zero-padded and split into `stride` column phases, so
-//! every tap of a stride-2 kernel is a contiguous load. The register tile is 6 output channels ×
-//! 16 output pixels (12 AVX2 accumulators, one FMA per weight broadcast and input vector); rows
-//! are spread over the current rayon pool. Bias (with batch-norm folded into it), a residual
-//! add and the ReLU are applied while the tile is still in registers' reach.
+//! Forward: a direct convolution on NCHW tensors. Weights are packed once per layer in blocks of
+//! 6 output channels (4 for what 6 leave over), `[block][cin][ky][kx][width]`; the input is
+//! zero-padded and split into `stride` column phases, so every tap of a stride-2 kernel is a
+//! contiguous load. The register tile is one block × 16 output pixels (up to 12 AVX2
+//! accumulators, one FMA per weight broadcast and input vector); rows are spread over the current
+//! rayon pool, and input channels go in passes where a row's input would not fit in L2. Bias
+//! (with batch-norm folded into it), a residual add and the ReLU are applied while the tile is
+//! still in registers' reach.
 //!
 //! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
 //! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
@@ -26,6 +28,8 @@ mod winograd;
 const LANES: usize = 8;
 /// Output channels per register tile.
 const NJ: usize = 6;
+/// Output channels of the narrow tile, for the channels that do not fill blocks of 6.
+const NJ_NARROW: usize = 4;
 /// 8-wide vectors of output pixels per register tile. 6 × 2 accumulators, 2 input vectors and
 /// one broadcast weight fit the 16 AVX2 registers (4 × 3 needs all 16 and spilled).
 const NV: usize = 2;
@@ -72,7 +76,10 @@ impl ConvShape {
 #[derive(Debug)]
 pub struct PackedConv {
     shape: ConvShape,
+    /// Blocks of output channels, `[block][cin][ky][kx][width]`; see [`channel_blocks`].
     weights: Vec<f32>,
+    /// The first channel and the width (NJ or NJ_NARROW) of every block.
+    blocks: Vec<(usize, usize)>,
     bias: Vec<f32>,
     /// The Winograd transform of the weights, for the shapes [`winograd`] runs.
     winograd: Option<winograd::WinogradWeights>,
@@ -83,19 +90,22 @@ impl PackedConv {
     pub fn new(shape: ConvShape, weight: &[f32], bias: Option<&[f32]>) -> Self {
         let (cin, cout, taps) = (shape.cin, shape.cout, shape.taps());
         assert_eq!(weight.len(), cout * cin * taps, "weight size");
-        let blocks = cout.div_ceil(NJ);
-        let mut weights = vec![0.0; blocks * cin * taps * NJ];
-        for co in 0..cout {
-            let (b, j) = (co / NJ, co % NJ);
-            for ci in 0..cin {
-                for t in 0..taps {
-                    weights[((b * cin + ci) * taps + t) * NJ + j] =
-                        weight[(co * cin + ci) * taps + t];
+        let blocks = channel_blocks(cout);
+        let &(last, width) = blocks.last().expect("cout > 0");
+        let mut weights = vec![0.0; (last + width) * cin * taps];
+        for &(c0, width) in &blocks {
+            let block = &mut weights[c0 * cin * taps..(c0 + width) * cin * taps];
+            for (j, co) in (c0..(c0 + width).min(cout)).enumerate() {
+                for ci in 0..cin {
+                    for t in 0..taps {
+                        block[(ci * taps + t) * width + j] = weight[(co * cin + ci) * taps + t];
+                    }
                 }
             }
         }
-        // Padded to whole blocks, so a tile may read a block's biases past cout.
-        let mut padded = vec![0.0; blocks * NJ];
+        // Padded to whole blocks of 6 (Winograd's) and of the blocks above, so a tile may read
+        // a block's biases past cout.
+        let mut padded = vec![0.0; cout.div_ceil(NJ) * NJ];
         if let Some(b) = bias {
             assert_eq!(b.len(), cout, "bias size");
             padded[..cout].copy_from_slice(b);
@@ -104,6 +114,7 @@ impl PackedConv {
         Self {
             shape,
             weights,
+            blocks,
             bias,
             winograd: winograd::covers(&shape)
                 .then(|| winograd::WinogradWeights::new(&shape, weight)),
@@ -113,6 +124,28 @@ impl PackedConv {
     pub fn shape(&self) -> ConvShape {
         self.shape
     }
+}
+
+/// The register tiles' blocks of `cout` output channels: `(first channel, width)`, blocks of 6
+/// and, for what is left, of 4 (a block of 4 runs almost as fast per channel on this CPU, whose
+/// single 256-bit FMA a cycle leaves loads to spare): 32 channels are 6·4 + 4·2 rather than six
+/// blocks of 6, one of them two-thirds padding. Only a last block can be partly padding.
+fn channel_blocks(cout: usize) -> Vec<(usize, usize)> {
+    let (sixes, narrow) = match (cout / NJ, cout % NJ) {
+        (s, 0) => (s, 0),
+        (s, 2) if s > 0 => (s - 1, 2), // 6 + 2 = 4 + 4
+        (s, 1..=4) => (s, 1),
+        (s, _) => (s + 1, 0),
+    };
+    let widths = std::iter::repeat_n(NJ, sixes).chain(std::iter::repeat_n(NJ_NARROW, narrow));
+    let mut c0 = 0;
+    widths
+        .map(|w| {
+            let b = (c0, w);
+            c0 += w;
+            b
+        })
+        .collect()
 }
 
 /// One convolution as the network ran it: its shape and the input batch size.
@@ -151,6 +184,9 @@ fn note_call(shape: ConvShape, (n, _, h, w): Dims) {
 
 /// Floats of one band of prepared input rows (192 KiB: within L2 beside the weights).
 const BAND_FLOATS: usize = 48 * 1024;
+/// Floats of prepared input rows for one output row in one pass over input channels (see the
+/// band path of [`direct`]; 576 KiB: the passes' rows stream through L2).
+const PASS_FLOATS: usize = 144 * 1024;
 
 thread_local! {
     /// One band of prepared input rows of a direct convolution, per worker.
@@ -181,9 +217,11 @@ fn aliased(floats: usize) -> bool {
     floats % 1024 == 0
 }
 
-/// Floats per prepared plane of `floats` values: aliased ones get 64 bytes of slack.
+/// Floats per prepared plane of `floats` values: an odd number of cache lines, so that a tile's
+/// loads from consecutive channels fall in different L1 sets (the stem ran 2 % faster than with
+/// slack for 4 KB multiples only).
 fn plane_len(floats: usize) -> usize {
-    floats + if aliased(floats) { 16 } else { 0 }
+    (floats.div_ceil(16) | 1) * 16
 }
 
 impl Prep {
@@ -195,15 +233,16 @@ impl Prep {
         } else {
             (wr + (k - 1) / s, (ho - 1) * s + k, s, s)
         };
-        // Aliased planes get 64 bytes of slack, and such an input is copied rather than read
-        // in place.
-        let plane = plane_len(rows * wq);
+        // An aliased input is copied rather than read in place; a copy's planes are spaced
+        // apart by an odd number of cache lines.
+        let direct = k == 1 && s == 1 && w % LANES == 0 && !aliased(h * w);
+        let plane = if direct { h * w } else { plane_len(rows * wq) };
         Self {
             wq,
             plane,
             image: shape.cin * phases * plane,
             row_step,
-            direct: k == 1 && s == 1 && w % LANES == 0 && !aliased(h * w),
+            direct,
         }
     }
 }
@@ -298,17 +337,17 @@ struct Epilogue {
     relu: bool,
 }
 
-/// One register tile: output channels `cb·NJ ..` × `V·8` pixels of one row, whose first
-/// prepared input (phase 0, first tap row) is at `src`; results through the epilogue.
+/// One register tile: the `J` output channels of one block × `V·8` pixels of one row, whose
+/// first prepared input (phase 0, first tap row) is at `src`; results through the epilogue.
 ///
 /// # Safety
 /// `src` must address a prepared image laid out as `prep` with at least `cin` channels and the
-/// tile's rows and columns inside it; `w` must hold `cin · K² · NJ` packed weights; the
+/// tile's rows and columns inside it; `w` must hold `cin · K² · J` packed weights; the
 /// epilogue's pointers must cover its channels × pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)] // j and i index the accumulators and the loads together
-unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
+unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize, const J: usize>(
     src: *const f32,
     prep: Prep,
     cin: usize,
@@ -316,7 +355,7 @@ unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
     e: Epilogue,
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm256_setzero_ps(); V]; NJ];
+    let mut acc = [[_mm256_setzero_ps(); V]; J];
     let mut wp = w;
     for ci in 0..cin {
         let base = src.add(ci * S * prep.plane);
@@ -333,13 +372,13 @@ unsafe fn tile_avx2<const K: usize, const S: usize, const V: usize>(
                         aj[i] = _mm256_fmadd_ps(wv, v[i], aj[i]);
                     }
                 }
-                wp = wp.add(NJ);
+                wp = wp.add(J);
             }
         }
     }
     // Lanes of the last vector that hold pixels of this tile.
     let tail = e.pixels - (V - 1) * LANES;
-    for j in 0..NJ.min(e.channels) {
+    for j in 0..J.min(e.channels) {
         let b = _mm256_broadcast_ss(&*e.bias.add(j));
         for i in 0..V {
             let count = if i + 1 < V { LANES } else { tail };
@@ -389,14 +428,14 @@ unsafe fn finish8(mut y: std::arch::x86_64::__m256, e: &Epilogue, at: usize, cou
 /// # Safety
 /// As [`tile_avx2`].
 #[allow(clippy::needless_range_loop)]
-unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
+unsafe fn tile_portable<const K: usize, const S: usize, const V: usize, const J: usize>(
     src: *const f32,
     prep: Prep,
     cin: usize,
     w: *const f32,
     e: Epilogue,
 ) {
-    let mut acc = [[[0.0f32; LANES]; V]; NJ];
+    let mut acc = [[[0.0f32; LANES]; V]; J];
     let mut wp = w;
     for ci in 0..cin {
         let base = src.add(ci * S * prep.plane);
@@ -417,11 +456,11 @@ unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
                         }
                     }
                 }
-                wp = wp.add(NJ);
+                wp = wp.add(J);
             }
         }
     }
-    for j in 0..NJ.min(e.channels) {
+    for j in 0..J.min(e.channels) {
         for x in 0..e.pixels {
             let at = j * e.stride + x;
             let mut y = acc[j][x / LANES][x % LANES] + *e.bias.add(j);
@@ -435,17 +474,28 @@ unsafe fn tile_portable<const K: usize, const S: usize, const V: usize>(
 
 type TileFn = unsafe fn(*const f32, Prep, usize, *const f32, Epilogue);
 
-fn tile_fn(kernel: usize, stride: usize, vectors: usize) -> TileFn {
+/// The tile for `vectors` (1 or NV) vectors of pixels and a block `width` (NJ or NJ_NARROW)
+/// channels wide.
+fn tile_fn(kernel: usize, stride: usize, vectors: usize, width: usize) -> TileFn {
+    macro_rules! by_channels {
+        ($f:ident, $k:literal, $s:literal, $v:expr) => {
+            if width == NJ {
+                $f::<$k, $s, $v, NJ> as TileFn
+            } else {
+                $f::<$k, $s, $v, NJ_NARROW>
+            }
+        };
+    }
     macro_rules! pick {
         ($f:ident) => {
             // 1×1 inputs are prepared subsampled: they read as stride 1.
             match (kernel, stride, vectors) {
-                (1, _, 1) => $f::<1, 1, 1> as TileFn,
-                (1, _, _) => $f::<1, 1, NV>,
-                (3, 1, 1) => $f::<3, 1, 1>,
-                (3, 1, _) => $f::<3, 1, NV>,
-                (3, _, 1) => $f::<3, 2, 1>,
-                _ => $f::<3, 2, NV>,
+                (1, _, 1) => by_channels!($f, 1, 1, 1),
+                (1, _, _) => by_channels!($f, 1, 1, NV),
+                (3, 1, 1) => by_channels!($f, 3, 1, 1),
+                (3, 1, _) => by_channels!($f, 3, 1, NV),
+                (3, _, 1) => by_channels!($f, 3, 2, 1),
+                _ => by_channels!($f, 3, 2, NV),
             }
         };
     }
@@ -571,50 +621,89 @@ fn direct(packed: &PackedConv, call: Call, dst: SyncPtr) {
     let (ho, wo) = shape.out_hw(h, w).expect("checked by forward");
     let prep = Prep::new(&shape, h, w, ho, wo);
     let vectors = wo.div_ceil(LANES);
-    let tiles: Vec<(usize, TileFn)> = (0..vectors)
+    // Per run of NV vectors: its first vector, and its tiles for blocks of NJ and NJ_NARROW
+    // channels.
+    let tiles: Vec<(usize, TileFn, TileFn)> = (0..vectors)
         .step_by(NV)
         .map(|v0| {
+            let v = (vectors - v0).min(NV);
             (
                 v0,
-                tile_fn(shape.kernel, shape.stride, (vectors - v0).min(NV)),
+                tile_fn(shape.kernel, shape.stride, v, NJ),
+                tile_fn(shape.kernel, shape.stride, v, NJ_NARROW),
             )
         })
         .collect();
-    let blocks = cout.div_ceil(NJ);
     let taps = shape.taps();
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
-    // Output row y of image img, whose first prepared input row is at `row_src` (laid out as
-    // `p`).
-    let row = |img: usize, y: usize, row_src: *const f32, p: Prep, tiles: &[(usize, TileFn)]| {
-        let run = |v0: usize, tile: TileFn, cb: usize| {
+    // Loop order over a row's tiles. Tiles outer, channel blocks inner: the tile's input
+    // (cin × k rows × 18 floats) stays in L1 while the packed weights stream from L2, which
+    // suits few output channels (the stem's 32). Blocks outer, tiles inner: a block's weights
+    // stay in L1 while the input streams from L2, and the stores run along the rows of 4 or 6
+    // channels instead of striding over every output plane, planes that share a few cache sets
+    // when they are a multiple of 4 KB apart (`paper`'s 128 → 512 at 256² ran 1.15× faster,
+    // its 64 → 128 1.17×; small maps gain nothing).
+    let blocks_outer = cout >= 64 && ho * wo >= 64 * 64;
+    // Output row y of image img over input channels `pass` (all of them unless the band path
+    // splits them), whose first prepared input row is at `row_src` (laid out as `p`). The first
+    // pass adds the bias and the residual, later ones add what the earlier ones stored, the last
+    // applies the ReLU.
+    let row = |img: usize,
+               y: usize,
+               row_src: *const f32,
+               p: Prep,
+               tiles: &[(usize, TileFn, TileFn)],
+               pass: std::ops::Range<usize>| {
+        let (first, last) = (pass.start == 0, pass.end == cin);
+        let run = |v0: usize, tile: TileFn, (co, width): (usize, usize)| {
             let x0 = v0 * LANES;
-            let co = cb * NJ;
             let at = ((img * cout + co) * ho + y) * wo + x0;
+            // SAFETY (all pointers): channels co.., row y, pixels x0.. of image img.
+            let out = unsafe { dst.get().add(at) };
             let e = Epilogue {
-                // SAFETY (all three): channels co.., row y, pixels x0.. of image img.
-                out: unsafe { dst.get().add(at) },
-                residual: if res == 0 {
+                out,
+                residual: if !first {
+                    out
+                } else if res == 0 {
                     std::ptr::null()
                 } else {
                     unsafe { (res as *const f32).add(at) }
                 },
-                bias: unsafe { packed.bias.as_ptr().add(co) },
+                bias: if first {
+                    unsafe { packed.bias.as_ptr().add(co) }
+                } else {
+                    NO_BIAS.as_ptr()
+                },
                 stride: ho * wo,
                 channels: cout - co,
                 pixels: (wo - x0).min(NV * LANES),
-                relu,
+                relu: relu && last,
             };
-            let wts = unsafe { packed.weights.as_ptr().add(cb * cin * taps * NJ) };
-            // SAFETY: the prepared rows hold every tap of output row y, with
-            // wq ≥ 8·vectors + (k−1)/s columns per phase, which covers every load of every
+            let wts = unsafe {
+                packed
+                    .weights
+                    .as_ptr()
+                    .add((co * cin + pass.start * width) * taps)
+            };
+            // SAFETY: the prepared rows hold every tap of output row y for the pass's channels,
+            // with wq ≥ 8·vectors + (k−1)/s columns per phase, which covers every load of every
             // tile; this task alone writes row y of image img.
-            unsafe { tile(row_src.add(x0), p, cin, wts, e) };
+            unsafe { tile(row_src.add(x0), p, pass.len(), wts, e) };
         };
-        // Tiles outer, channel blocks inner: the tile's input (cin × k rows × 18 floats) stays
-        // in L1 while the packed weights stream from L2 (6 floats per 12 FMAs against 16).
-        for &(v0, tile) in tiles {
-            for cb in 0..blocks {
-                run(v0, tile, cb);
+        let tile = |v0, wide, narrow, block: (usize, usize)| {
+            run(v0, if block.1 == NJ { wide } else { narrow }, block)
+        };
+        if blocks_outer {
+            for &block in &packed.blocks {
+                for &(v0, wide, narrow) in tiles {
+                    tile(v0, wide, narrow, block);
+                }
+            }
+        } else {
+            for &(v0, wide, narrow) in tiles {
+                for &block in &packed.blocks {
+                    tile(v0, wide, narrow, block);
+                }
             }
         }
     };
@@ -628,22 +717,37 @@ fn direct(packed: &PackedConv, call: Call, dst: SyncPtr) {
             let mine = &tiles[c * chunk..((c + 1) * chunk).min(tiles.len())];
             // SAFETY: row y of image img of the input itself.
             let row_src = unsafe { x.as_ptr().add(img * cin * h * w + y * w) };
-            row(img, y, row_src, prep, mine);
+            row(img, y, row_src, prep, mine, 0..cin);
         });
         return;
     }
     // Bands of output rows, each preparing its own input rows into a buffer that stays in L2
     // (preparing the whole image first sent it through memory twice: 10 MB for the stem).
+    // Where one output row of all input channels would take more than PASS_FLOATS, the input
+    // channels go in passes, each adding to what the last stored: the 160-channel stem at 1024²
+    // needed 2 MB a row, and ran 1.19× faster in four passes of 40 channels (1.15× in eleven of
+    // 15).
     let phases = prep.image / (cin * prep.plane);
     let halo = shape.kernel - prep.row_step.min(shape.kernel);
-    let per_row = cin * phases * prep.wq;
-    let band = ((BAND_FLOATS / per_row).saturating_sub(halo) / prep.row_step)
+    let per_channel_row = phases * prep.wq;
+    let passes = (cin * per_channel_row * shape.kernel).div_ceil(PASS_FLOATS);
+    let pass_len = cin.div_ceil(passes);
+    let per_row = pass_len * per_channel_row;
+    let mut band = ((BAND_FLOATS / per_row).saturating_sub(halo) / prep.row_step)
         .clamp(1, ho.div_ceil(8).max(1));
+    // A few bands are shared evenly between the threads (7 bands of 3 of a 20-row map kept one
+    // thread idle for a seventh of the call; 10 of 2 ran it 1.1× faster).
+    let threads = rayon::current_num_threads();
+    if n * ho.div_ceil(band) < 16 * threads {
+        while band > 1 && n * ho.div_ceil(band) % threads != 0 {
+            band -= 1;
+        }
+    }
     let rows_b = (band - 1) * prep.row_step + shape.kernel;
     let plane_b = plane_len(rows_b * prep.wq);
     let prep_b = Prep {
         plane: plane_b,
-        image: cin * phases * plane_b,
+        image: pass_len * phases * plane_b,
         ..prep
     };
     let bands = ho.div_ceil(band);
@@ -654,19 +758,29 @@ fn direct(packed: &PackedConv, call: Call, dst: SyncPtr) {
         let rows = r0..r0 + (y1 - 1 - y0) * prep.row_step + shape.kernel;
         BAND.with(|b| {
             let buf = &mut *b.borrow_mut();
-            buf.resize(prep_b.image, 0.0);
+            buf.resize(prep_b.image + 16, 0.0);
+            // Planes start on cache lines.
+            let off = (64 - buf.as_ptr() as usize % 64) % 64 / std::mem::size_of::<f32>();
+            let buf = &mut buf[off..off + prep_b.image];
             let image = &x[img * cin * h * w..][..cin * h * w];
-            for (d, src) in buf.chunks_mut(phases * plane_b).zip(image.chunks(h * w)) {
-                prepare_rows(&shape, src, h, w, prep_b, rows.clone(), d);
-            }
-            for y in y0..y1 {
-                // SAFETY: prepared row (y − y0)·row_step of the band, inside the buffer.
-                let row_src = unsafe { buf.as_ptr().add((y - y0) * prep.row_step * prep.wq) };
-                row(img, y, row_src, prep_b, &tiles);
+            for c0 in (0..cin).step_by(pass_len) {
+                let pass = c0..(c0 + pass_len).min(cin);
+                let channels = image[pass.start * h * w..pass.end * h * w].chunks(h * w);
+                for (d, src) in buf.chunks_mut(phases * plane_b).zip(channels) {
+                    prepare_rows(&shape, src, h, w, prep_b, rows.clone(), d);
+                }
+                for y in y0..y1 {
+                    // SAFETY: prepared row (y − y0)·row_step of the band, inside the buffer.
+                    let row_src = unsafe { buf.as_ptr().add((y - y0) * prep.row_step * prep.wq) };
+                    row(img, y, row_src, prep_b, &tiles, pass.clone());
+                }
             }
         });
     });
 }
+
+/// The bias of every pass over input channels after the first.
+static NO_BIAS: [f32; NJ] = [0.0; NJ];
 
 /// `col[(ci·k + ky)·k + kx][y·wo + x] = x[ci][y·s + ky − p][x·s + kx − p]` (zero outside).
 fn im2col(shape: &ConvShape, x: &[f32], h: usize, w: usize, ho: usize, wo: usize, col: &mut [f32]) {
@@ -1264,7 +1378,35 @@ mod tests {
         // 64 → 96), and a 7 × 5 output.
         (1, 64, 96, 40, 40, 3, 2),
         (1, 5, 7, 13, 9, 3, 2),
+        // Rows so long that the input channels go in passes (51 + 50; 150 + 150 on the 1×1),
+        // each pass adding to what the last stored; blocks of 6 and 4 channels, padded ones.
+        (2, 101, 10, 5, 600, 3, 2),
+        (1, 300, 2, 3, 1024, 1, 2),
+        // Maps of ≥ 64² outputs and ≥ 64 channels, whose rows run channel blocks outer.
+        (1, 5, 70, 64, 64, 1, 1),
+        (1, 3, 64, 128, 130, 3, 2),
     ];
+
+    #[test]
+    fn channel_blocks_cover_every_channel_once() {
+        for cout in 1..=70 {
+            let blocks = channel_blocks(cout);
+            let mut next = 0;
+            for (i, &(c0, width)) in blocks.iter().enumerate() {
+                assert_eq!(c0, next, "cout {cout}");
+                assert!(width == NJ || width == NJ_NARROW, "cout {cout}");
+                next += width;
+                if i + 1 < blocks.len() {
+                    assert!(next <= cout, "cout {cout}: only the last block is padded");
+                }
+            }
+            assert!(
+                next >= cout && next - cout < NJ_NARROW,
+                "cout {cout}: {blocks:?}"
+            );
+        }
+        assert_eq!(channel_blocks(32).iter().map(|b| b.1).sum::<usize>(), 32);
+    }
 
     #[test]
     fn forward_matches_candle_with_bias_residual_relu() {
