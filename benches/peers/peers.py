@@ -164,6 +164,37 @@ def session(model_bytes, threads):
     return ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
 
 
+def bound(sess, inputs, outputs):
+    """A call of `sess` on buffers bound once (IO binding): ORT reads the inputs in place and
+    writes into the same output buffers every call, as OSIS's workspace does."""
+    import onnxruntime as ort
+
+    io = sess.io_binding()
+    keep = []
+    for name, value in inputs.items():
+        v = ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(value))
+        keep.append(v)
+        io.bind_ortvalue_input(name, v)
+    for name, shape in outputs.items():
+        v = ort.OrtValue.ortvalue_from_shape_and_type(list(shape), np.float32)
+        keep.append(v)
+        io.bind_ortvalue_output(name, v)
+
+    def call():
+        sess.run_with_iobinding(io)
+        return keep
+
+    return call
+
+
+def ort_ms(sess, inputs, outputs, iterations):
+    """ORT's median time, the faster of a plain `run` (new outputs each call) and of IO binding
+    (outputs written in place): binding saves a 128 MB output's page faults, but was slower on
+    some small layers."""
+    plain = median_ms(lambda: sess.run(None, inputs), iterations)
+    return min(plain, median_ms(bound(sess, inputs, outputs), iterations))
+
+
 def median_ms(f, iterations):
     f()
     times = []
@@ -193,13 +224,13 @@ def network(label, weights, bench_args, iterations, threads, work):
             raise SystemExit(f"{label}: output {name} has {value.size} values in ONNX, {want.size} in OSIS")
         err = float(np.max(np.abs(value.ravel() - want)) / max(np.max(np.abs(want)), 1e-12))
         worst = max(worst, err)
-    ort_ms = median_ms(lambda: sess.run(None, {"input": x}), iterations)
+    peer_ms = ort_ms(sess, {"input": x}, {n: v.shape for n, v in got.items()}, iterations)
     return {
         "check": f"network {label}",
         "ours_ms": ours["network_ms"],
         "peer": "onnxruntime",
-        "peer_ms": ort_ms,
-        "ratio": ours["network_ms"] / ort_ms,
+        "peer_ms": peer_ms,
+        "ratio": ours["network_ms"] / peer_ms,
         "target": "ratio <= 1",
         "max_rel_diff": worst,
     }
@@ -230,14 +261,16 @@ def convs(preset, iterations, threads):
             [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")],
         )
         sess = session(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString(), threads)
-        ort_ms = median_ms(lambda: sess.run(None, {"x": x}), iterations)
+        p, s = c["pad"], c["stride"]
+        out_shape = (1, cout, (c["h"] + 2 * p - k) // s + 1, (c["w"] + 2 * p - k) // s + 1)
+        peer_ms = ort_ms(sess, {"x": x}, {"out": out_shape}, iterations)
         rows.append(
             {
                 "check": f"conv {preset} {cin}->{cout} {k}x{k} s{c['stride']} @{c['h']}x{c['w']}",
                 "ours_ms": line["ours_ms"],
                 "peer": "onnxruntime",
-                "peer_ms": ort_ms,
-                "ratio": line["ours_ms"] / ort_ms,
+                "peer_ms": peer_ms,
+                "ratio": line["ours_ms"] / peer_ms,
                 "target": "ratio <= 1",
             }
         )
