@@ -362,7 +362,8 @@ pub fn associate(
     // Competitors: at most k things, then every stuff class (U is the same for all points).
     let first_stuff = k.min(n_things);
     let n_rows = first_stuff + stuff.len();
-    out.clear();
+    // Every field of every point is written below, so a buffer kept from the last frame is
+    // not filled first.
     out.resize(
         points.len(),
         Association {
