@@ -210,15 +210,14 @@ impl Dbscan {
         resize_with(&mut self.sorted_labels, n, || AtomicI32::new(NOISE));
     }
 
-    /// For every cell, the (at most (2·REACH + 1)²) runs of sorted positions that hold every
-    /// point of the (2·REACH + 1)³ cells around it. Cells with the same first two coordinates
+    /// For every cell, the (at most (2·REACH + 1)²) runs of sorted cells that hold every point
+    /// of the (2·REACH + 1)³ cells around it. Cells with the same first two coordinates
     /// are contiguous in sorted order, and each column offset maps the sorted cells to
     /// increasing keys, so one forward sweep per offset finds all bounds (after one binary
     /// search per chunk).
     fn find_runs(&mut self) {
         const CHUNK: usize = 512;
         let cells = &self.cells[..self.cells.len() - 1];
-        let bounds = &self.cells;
         // Written in place (no per-chunk vectors: a stream reuses the buffer).
         self.runs.clear();
         self.runs.resize(cells.len(), Runs::default());
@@ -255,7 +254,7 @@ impl Dbscan {
                                 b += 1;
                             }
                             if a < b {
-                                o.runs[o.len as usize] = (bounds[a].1, bounds[b].1);
+                                o.runs[o.len as usize] = (a as u32, b as u32);
                                 o.len += 1;
                             }
                         }
@@ -264,7 +263,12 @@ impl Dbscan {
             });
     }
 
-    /// Sorted positions of cell `ci`'s points, and its neighbour runs.
+    /// The sorted positions of the points of a run of cells.
+    fn span(&self, (a, b): (u32, u32)) -> std::ops::Range<usize> {
+        self.cells[a as usize].1 as usize..self.cells[b as usize].1 as usize
+    }
+
+    /// Sorted positions of cell `ci`'s points, and its neighbour runs of cells.
     fn cell(&self, ci: usize) -> (std::ops::Range<usize>, &[(u32, u32)]) {
         let r = &self.runs[ci];
         (
@@ -286,8 +290,11 @@ impl Dbscan {
                 // Counted without a branch per neighbour, and checked every 8 (a few more
                 // distances than needed, against a mispredicted branch at each).
                 let mut count = 0;
-                'search: for &(lo, hi) in runs {
-                    let (mut j, hi) = (lo as usize, hi as usize);
+                'search: for &run in runs {
+                    let std::ops::Range {
+                        start: mut j,
+                        end: hi,
+                    } = self.span(run);
                     while j < hi {
                         let end = (j + 8).min(hi);
                         for q in j..end {
@@ -403,14 +410,9 @@ impl Dbscan {
             }
             let box_i = cell_box(ci);
             let (points, runs) = self.cell(ci);
-            for &(lo, hi) in runs {
+            for &(a, b) in runs {
                 // Later cells only: each pair of cells once, and the own cell is done.
-                let from = (lo as usize).max(points.end);
-                if from >= hi as usize {
-                    continue;
-                }
-                let mut cj = self.cells.partition_point(|c| (c.1 as usize) < from);
-                while (self.cells[cj].1 as usize) < hi as usize {
+                for cj in (a as usize).max(ci + 1)..b as usize {
                     let (rep_j, whole_j) = state[cj];
                     let both = whole_i && whole_j;
                     if rep_j != NO_CORE
@@ -420,7 +422,6 @@ impl Dbscan {
                         let others = self.cells[cj].1 as usize..self.cells[cj + 1].1 as usize;
                         self.link_cells(dim, eps2, points.clone(), others, cell_box(cj), both);
                     }
-                    cj += 1;
                 }
             }
         });
@@ -553,8 +554,8 @@ impl Dbscan {
             for i in points.filter(|&i| !self.core[i].load(Relaxed)) {
                 let p = self.point(dim, i);
                 let mut best = i32::MAX;
-                for &(lo, hi) in runs {
-                    for j in lo as usize..hi as usize {
+                for &run in runs {
+                    for j in self.span(run) {
                         if self.core[j].load(Relaxed) {
                             let l = self.sorted_labels[j].load(Relaxed);
                             if l < best && sq_dist(p, self.point(dim, j)) <= eps2 {
@@ -631,7 +632,7 @@ fn grid_axes(features: &[f32], dim: usize) -> Vec<usize> {
 /// per axis hold.
 const REACH: usize = 2;
 
-/// Up to (2·REACH + 1)² runs `[start, end)` of sorted positions.
+/// Up to (2·REACH + 1)² runs `[first, end)` of sorted cells, each contiguous in sorted order.
 #[derive(Clone, Copy, Debug)]
 struct Runs {
     len: u8,
