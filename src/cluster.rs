@@ -412,8 +412,9 @@ impl Dbscan {
             let (points, runs) = self.cell(ci);
             for &(a, b) in runs {
                 // Later cells only: each pair of cells once, and the own cell is done.
-                for cj in (a as usize).max(ci + 1)..b as usize {
-                    let (rep_j, whole_j) = state[cj];
+                let first = (a as usize).max(ci + 1);
+                let later = state.get(first..b as usize).unwrap_or(&[]);
+                for (cj, &(rep_j, whole_j)) in (first..).zip(later) {
                     let both = whole_i && whole_j;
                     if rep_j != NO_CORE
                         && box_gap2(box_i, cell_box(cj)) <= eps2
