@@ -677,7 +677,18 @@ fn check(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Result<()
             "min_points must be at least 1".into(),
         ));
     }
-    if let Some(i) = features.iter().position(|v| !v.is_finite()) {
+    // Blocks tested without a branch per value (vectorised), then the bad one searched.
+    let finite = |v: &f32| v.is_finite();
+    let block = features
+        .chunks(256)
+        .position(|c| !c.iter().fold(true, |all, v| all & finite(v)));
+    if let Some(i) = block.map(|b| {
+        b * 256
+            + features[b * 256..]
+                .iter()
+                .position(|v| !finite(v))
+                .expect("a value that is not finite")
+    }) {
         return Err(Error::InvalidArgument(format!(
             "feature {} of point {} is not finite ({})",
             i % dim,
@@ -909,6 +920,11 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("not finite"));
+        // Past the first blocks of 256 values: the message names the right point.
+        let mut many = vec![0.25; 600 * 2];
+        many[2 * 450 + 1] = f32::INFINITY;
+        let e = dbscan(&many, 2, 0.5, 1).unwrap_err().to_string();
+        assert!(e.contains("feature 1 of point 450 is not finite"), "{e}");
         assert_eq!(dbscan(&[], 3, 0.5, 1).unwrap(), Vec::<i32>::new());
     }
 }
