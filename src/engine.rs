@@ -6,6 +6,8 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
+use rayon::prelude::*;
+
 use crate::associate::{associate, Assignment, Association, ThingSet};
 use crate::bev;
 use crate::cluster::{Dbscan, NOISE};
@@ -124,6 +126,8 @@ struct Frame {
     /// Newest-sweep points inside the region, and their index in the pushed sweep.
     pts: Vec<[f32; 3]>,
     idx: Vec<u32>,
+    /// How many points of each chunk of the newest sweep lie inside the region.
+    kept: Vec<usize>,
     /// The thing and point branches as (h, w, C).
     thing_hwc: Vec<f32>,
     point_hwc: Vec<f32>,
@@ -299,16 +303,35 @@ impl Session {
             .collect();
         // Points of the newest sweep inside the region: the ones that get a label.
         let fr = &mut self.frame;
-        // Written without a branch: every point is stored, and the count moves past it when it
-        // is inside.
+        // Kept in chunks on the pool, each written without a branch (every point is stored, and
+        // the count moves past it when it is inside), then the chunks closed up in order.
+        const CHUNK: usize = 16 * 1024;
         let n = newest.points.len();
         fr.pts.resize(n, [0.0; 3]);
         fr.idx.resize(n, 0);
+        let roi = cfg.roi;
+        fr.kept.clear();
+        fr.kept.par_extend(
+            fr.pts
+                .par_chunks_mut(CHUNK)
+                .zip(fr.idx.par_chunks_mut(CHUNK))
+                .zip(newest.points.par_chunks(CHUNK))
+                .zip(newest.input_index.par_chunks(CHUNK))
+                .map(|(((pts, idx), src), src_idx)| {
+                    let mut kept = 0;
+                    for (p, i) in src.iter().zip(src_idx) {
+                        pts[kept] = *p;
+                        idx[kept] = *i;
+                        kept += usize::from(roi.contains(*p));
+                    }
+                    kept
+                }),
+        );
         let mut kept = 0;
-        for (p, i) in newest.points.iter().zip(&newest.input_index) {
-            fr.pts[kept] = *p;
-            fr.idx[kept] = *i;
-            kept += usize::from(cfg.roi.contains(*p));
+        for (c, &k) in fr.kept.iter().enumerate() {
+            fr.pts.copy_within(c * CHUNK..c * CHUNK + k, kept);
+            fr.idx.copy_within(c * CHUNK..c * CHUNK + k, kept);
+            kept += k;
         }
         fr.pts.truncate(kept);
         fr.idx.truncate(kept);

@@ -215,16 +215,14 @@ fn real_kitti_and_nuscenes_sweeps_run_through_the_default_model() {
         s.push_sweep(&cloud.data, cloud.stride, 0, None).unwrap();
         let seg = s.segment().unwrap();
         assert_eq!(seg.num_points(), points);
-        let inside = cloud.xyz().filter(|p| cfg.roi.contains(*p)).count();
-        let labelled = seg
-            .class_ids
-            .iter()
-            .filter(|&&c| c != CLASS_IGNORED)
-            .count();
-        assert_eq!(
-            labelled, inside,
-            "{file}: every point inside the region is labelled"
+        // Point by point (the sweep spans several chunks of the region filter).
+        let inside: Vec<bool> = cloud.xyz().map(|p| cfg.roi.contains(p)).collect();
+        let labelled: Vec<bool> = seg.class_ids.iter().map(|&c| c != CLASS_IGNORED).collect();
+        assert!(
+            inside == labelled,
+            "{file}: the points inside the region, and only they, are labelled"
         );
+        let inside = inside.iter().filter(|&&b| b).count();
         assert!(inside > points / 2, "{file}: {inside} of {points} inside");
     }
 }
