@@ -123,13 +123,26 @@ fn fixed_set(
 
 impl Candidates {
     fn new(points: &[[f32; 3]], centers: &[[f32; 2]], k: usize) -> Self {
-        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        for p in points {
-            for a in 0..2 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        // The points' horizontal bounds, chunk by chunk on the pool.
+        let none = || ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        let (lo, hi) = points
+            .par_chunks(8192)
+            .map(|chunk| {
+                let (mut lo, mut hi) = none();
+                for p in chunk {
+                    for a in 0..2 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+                (lo, hi)
+            })
+            .reduce(none, |(l0, h0), (l1, h1)| {
+                (
+                    [l0[0].min(l1[0]), l0[1].min(l1[1])],
+                    [h0[0].max(h1[0]), h0[1].max(h1[1])],
+                )
+            });
         let count = |a: usize| (((hi[a] - lo[a]) / CELL).floor() as usize + 1).min(4096);
         let (cols, rows) = (count(0), count(1));
         let tree = ImmutableKdTree::<f32, 2>::new_from_slice(centers)
