@@ -602,26 +602,24 @@ fn radix_sort(keys: &mut Vec<(u64, u32)>, tmp: &mut Vec<(u64, u32)>, bits: u32) 
 
 /// The (up to) three coordinates with the widest spread: the grid over them separates the most
 /// points (the metric axes for a trained model's features; embedding axes where they spread
-/// more, as with random weights).
+/// more, as with random weights). The spread comes from at most 4,096 evenly strided points:
+/// the choice only steers the speed, never the clusters (the full distance decides), and over
+/// every point it took 0.27 ms of a 37k-point frame.
 fn grid_axes(features: &[f32], dim: usize) -> Vec<usize> {
     if dim <= 3 {
         return (0..dim).collect();
     }
-    let zero = || (0usize, vec![0f64; dim], vec![0f64; dim]);
-    let (n, sum, sq) = features
-        .par_chunks_exact(dim)
-        .fold(zero, |(n, mut s, mut q), p| {
-            for k in 0..dim {
-                s[k] += p[k] as f64;
-                q[k] += p[k] as f64 * p[k] as f64;
-            }
-            (n + 1, s, q)
-        })
-        .reduce(zero, |(n, s, q), (m, t, r)| {
-            let add = |a: Vec<f64>, b: Vec<f64>| a.iter().zip(&b).map(|(x, y)| x + y).collect();
-            (n + m, add(s, t), add(q, r))
-        });
-    let var = |k: usize| sq[k] / n as f64 - (sum[k] / n as f64).powi(2);
+    let n = features.len() / dim;
+    let (mut sum, mut sq, mut count) = (vec![0f64; dim], vec![0f64; dim], 0usize);
+    for p in features.chunks_exact(dim).step_by(n.div_ceil(4096).max(1)) {
+        for k in 0..dim {
+            sum[k] += p[k] as f64;
+            sq[k] += p[k] as f64 * p[k] as f64;
+        }
+        count += 1;
+    }
+    let m = count.max(1) as f64;
+    let var = |k: usize| sq[k] / m - (sum[k] / m).powi(2);
     let mut axes: Vec<usize> = (0..dim).collect();
     axes.sort_by(|&a, &b| var(b).total_cmp(&var(a)).then(a.cmp(&b)));
     axes.truncate(3);
