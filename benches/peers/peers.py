@@ -189,8 +189,8 @@ def bound(sess, inputs, outputs):
 
 def ort_ms(sess, inputs, outputs, iterations):
     """ORT's median time, the faster of a plain `run` (new outputs each call) and of IO binding
-    (outputs written in place): binding saves a 128 MB output's page faults, but was slower on
-    some small layers."""
+    (outputs written in place): binding took `paper`'s 128 -> 512 layer (a 128 MB output) from
+    134 to 115 ms, but was slower on some small layers."""
     plain = median_ms(lambda: sess.run(None, inputs), iterations)
     return min(plain, median_ms(bound(sess, inputs, outputs), iterations))
 
