@@ -263,18 +263,20 @@ impl Dbscan {
             });
     }
 
-    /// The sorted positions of the points of a run of cells.
+    /// The sorted positions of the points of a run of cells `[a, b)`.
     fn span(&self, (a, b): (u32, u32)) -> std::ops::Range<usize> {
         self.cells[a as usize].1 as usize..self.cells[b as usize].1 as usize
+    }
+
+    /// The sorted positions of cell `ci`'s points.
+    fn points_of(&self, ci: usize) -> std::ops::Range<usize> {
+        self.span((ci as u32, ci as u32 + 1))
     }
 
     /// Sorted positions of cell `ci`'s points, and its neighbour runs of cells.
     fn cell(&self, ci: usize) -> (std::ops::Range<usize>, &[(u32, u32)]) {
         let r = &self.runs[ci];
-        (
-            self.cells[ci].1 as usize..self.cells[ci + 1].1 as usize,
-            &r.runs[..r.len as usize],
-        )
+        (self.points_of(ci), &r.runs[..r.len as usize])
     }
 
     fn point(&self, dim: usize, pos: usize) -> &[f32] {
@@ -420,7 +422,7 @@ impl Dbscan {
                         && box_gap2(box_i, cell_box(cj)) <= eps2
                         && !(both && self.find(rep_i) == self.find(rep_j))
                     {
-                        let others = self.cells[cj].1 as usize..self.cells[cj + 1].1 as usize;
+                        let others = self.points_of(cj);
                         self.link_cells(dim, eps2, points.clone(), others, cell_box(cj), both);
                     }
                 }
