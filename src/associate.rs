@@ -86,6 +86,10 @@ struct Candidates {
     k: usize,
 }
 
+/// Candidate lists up to this long find a point's k nearest by counting ranks in a block of
+/// this many; longer ones by insertion into a sorted list of k.
+const RANKED: usize = 8;
+
 /// A quarter without a set of its own.
 const NO_SET: u32 = u32::MAX;
 
@@ -253,13 +257,37 @@ impl Candidates {
         near: &mut Vec<(f32, u32)>,
         out: &mut Vec<u32>,
     ) {
-        // The k best so far, best first (by distance, then index): an insertion into a short
-        // sorted list beats a selection over the whole candidate list for small k.
-        near.clear();
-        let before = |a: (f32, u32), b: (f32, u32)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
-        for &t in self.of(p) {
+        let list = self.of(p);
+        let d2 = |t: u32| {
             let q = centers[t as usize];
-            let c = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2), t);
+            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)
+        };
+        out.clear();
+        if list.len() <= RANKED {
+            // A short list (the usual case): each candidate's rank among all of them (by
+            // distance, then place in the list, which is ascending index), counted over a
+            // padded block without branches; what is kept stays in ascending index.
+            let mut d = [f32::INFINITY; RANKED];
+            for (d, &t) in d.iter_mut().zip(list) {
+                *d = d2(t);
+            }
+            for (i, &t) in list.iter().enumerate() {
+                let di = d[i];
+                let rank: u32 = (0..RANKED)
+                    .map(|j| u32::from((d[j] < di) | ((d[j] == di) & (j < i))))
+                    .sum();
+                if (rank as usize) < k {
+                    out.push(t);
+                }
+            }
+            return;
+        }
+        // A long one: the k best so far, best first (by distance, then index), each new one
+        // inserted into that short sorted list.
+        let before = |a: (f32, u32), b: (f32, u32)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
+        near.clear();
+        for &t in list {
+            let c = (d2(t), t);
             if near.len() == k {
                 if !before(c, near[k - 1]) {
                     continue;
@@ -269,7 +297,6 @@ impl Candidates {
             let at = near.partition_point(|&n| before(n, c));
             near.insert(at, c);
         }
-        out.clear();
         out.extend(near.iter().map(|n| n.1));
         // Ascending prototype order makes ties resolve the same way every run.
         out.sort_unstable();
@@ -606,6 +633,13 @@ mod tests {
             let quarters = c.quarters.iter().flatten();
             assert!(quarters.clone().any(|&q| q != NO_SET), "k {k}");
             assert!(quarters.clone().any(|&q| q == NO_SET), "k {k}");
+            // Searched cells with short candidate lists (ranked) and, for k > 1, long ones
+            // (inserted).
+            let searched = (0..c.fixed.len())
+                .filter(|&i| !c.fixed[i])
+                .map(|i| c.list(i).len());
+            assert!(searched.clone().any(|n| n <= RANKED), "k {k}");
+            assert!(k == 1 || searched.clone().any(|n| n > RANKED), "k {k}");
             let (mut near, mut chosen) = (Vec::new(), Vec::new());
             for p in &points {
                 let got = c.nearest(p, &centers, k, &mut near, &mut chosen).to_vec();
