@@ -230,7 +230,7 @@ pub fn point_embeddings(
     let (h, w) = cfg.feature_hw();
     let (f, z) = (cfg.embedding_dim, cfg.z_bins);
     let c = f * z;
-    let cell = cfg.feature_cell();
+    let (cell, z_step) = (cfg.feature_cell(), cfg.z_step());
     out.clear();
     out.resize(points.len() * f, 0.0);
     // Chunks of points per task, and channels in blocks of 8 accumulated over the (at most 8)
@@ -242,7 +242,7 @@ pub fn point_embeddings(
             for (dst, p) in dst.chunks_exact_mut(f).zip(pts) {
                 let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
                 let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
-                let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], cfg.z_step()), z);
+                let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], z_step), z);
                 // All 8 corners, always in range (a weight may be 0).
                 let mut corners = [(0usize, 0f32); 8];
                 let mut at = 0;

@@ -43,7 +43,7 @@ pub fn axis_weights_clamped(u: f32, n: usize) -> [(usize, f32); 2] {
 /// `cell` metres: cell centres are at integer coordinates.
 #[inline]
 pub fn grid_coord(x: f32, origin: f32, cell: f32) -> f32 {
-    (x - origin) / cell - 0.5
+    (x - origin) * (1.0 / cell) - 0.5
 }
 
 #[cfg(test)]
