@@ -96,8 +96,13 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
         block * cfg.sweeps,
         "BEV buffer has the wrong size"
     );
-    out.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
-    let h = cfg.grid_h();
+    let t_count = sweeps.len().min(cfg.sweeps);
+    // Blocks without a sweep are zeroed here; each other block is zeroed by the task that
+    // splats into it, just before, while it stays in cache.
+    out[t_count * block..]
+        .par_chunks_mut(1 << 16)
+        .for_each(|c| c.fill(0.0));
+    let (h, w) = (cfg.grid_h(), cfg.grid_w());
     #[derive(Clone, Copy)]
     struct Block(*mut f32);
     // SAFETY: tasks write disjoint (sweep, row band) parts of the buffer.
@@ -110,7 +115,6 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
         }
     }
     let base = Block(out.as_mut_ptr());
-    let t_count = sweeps.len().min(cfg.sweeps);
     let threads = rayon::current_num_threads().clamp(1, h);
     let whole = t_count / threads * threads;
     let band = h.div_ceil(threads);
@@ -120,6 +124,10 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
         // SAFETY: block t, and only rows `rows` of it: whole sweeps go to one thread, and the
         // bands of a shared sweep are disjoint.
         unsafe {
+            for z in 0..cfg.z_bins {
+                let plane = dst.add((z * h + rows.start) * w);
+                std::ptr::write_bytes(plane, 0, rows.len() * w);
+            }
             if to_newest == Pose::IDENTITY {
                 splat_band(cfg, points, None, dst, rows);
             } else {
