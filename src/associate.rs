@@ -237,7 +237,7 @@ impl Candidates {
         // The quarter of the cell the point is in.
         let half = |a: usize, n: usize| {
             let u = ((p[a] - self.origin[a]) / CELL).max(0.0);
-            let i = (u as usize).min(n - 1);
+            let i = (u as i32 as usize).min(n - 1);
             usize::from(u - i as f32 >= 0.5)
         };
         let at = self.quarters[c][half(1, self.rows) * 2 + half(0, self.cols)];
@@ -303,8 +303,9 @@ impl Candidates {
     }
 
     fn cell_of(&self, p: &[f32; 3]) -> usize {
-        let cell =
-            |a: usize, n: usize| (((p[a] - self.origin[a]) / CELL).max(0.0) as usize).min(n - 1);
+        let cell = |a: usize, n: usize| {
+            (((p[a] - self.origin[a]) / CELL).max(0.0) as i32 as usize).min(n - 1)
+        };
         cell(1, self.rows) * self.cols + cell(0, self.cols)
     }
 

@@ -34,7 +34,7 @@ pub fn axis_weights_clamped(u: f32, n: usize) -> [(usize, f32); 2] {
     let u = u.clamp(0.0, (n - 1) as f32);
     // u ≥ 0, so truncation is the floor. At u = n − 1 the second weight is 0, and its index
     // stays in range, so no corner needs a branch.
-    let i0 = u as usize;
+    let i0 = u as i32 as usize;
     let f = u - i0 as f32;
     [(i0, 1.0 - f), ((i0 + 1).min(n - 1), f)]
 }
