@@ -49,11 +49,13 @@ impl Scorer {
     }
 }
 
-/// One point's result: its assignment and the softmax probability of U among its candidates.
+/// One point's result: its assignment and, for a point assigned [`Assignment::Unknown`], the
+/// softmax probability of U among its candidates (the confidence of an unknown instance is
+/// their mean). Points assigned elsewhere carry `None`: the softmax is skipped for them.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Association {
     pub assignment: Assignment,
-    pub unknown_prob: f32,
+    pub unknown_prob: Option<f32>,
 }
 
 /// Thing prototypes with the BEV object centre of their anchor.
@@ -409,7 +411,7 @@ pub fn associate(
         points.len(),
         Association {
             assignment: Assignment::Unknown,
-            unknown_prob: 1.0,
+            unknown_prob: None,
         },
     );
     out.par_chunks_mut(CHUNK)
@@ -454,6 +456,12 @@ pub fn associate(
             }
             // The softmax probability of U, across points.
             for (b, block) in out.chunks_mut(LANES).enumerate() {
+                if block.iter().all(|o| o.assignment != Assignment::Unknown) {
+                    for o in block {
+                        o.unknown_prob = None;
+                    }
+                    continue;
+                }
                 let lane = |r: usize| -> &[f32; LANES] {
                     rows[r * CHUNK + b * LANES..][..LANES]
                         .try_into()
@@ -475,7 +483,7 @@ pub fn associate(
                     }
                 }
                 for (l, o) in block.iter_mut().enumerate() {
-                    o.unknown_prob = u[l] / denom[l];
+                    o.unknown_prob = (o.assignment == Assignment::Unknown).then(|| u[l] / denom[l]);
                 }
             }
         });
@@ -510,6 +518,7 @@ mod tests {
             };
             let mut out = Vec::new();
             associate(&points, &emb, f, &things, &stuff, -2.0, k, &mut out);
+            let mut unknown = 0;
             for (i, p) in points.iter().enumerate() {
                 let phi = &emb[i * f..(i + 1) * f];
                 let mut near: Vec<(f32, u32)> = things
@@ -550,8 +559,18 @@ mod tests {
                     "{n_things} anchors, k {k}, point {i}"
                 );
                 let want = (-2.0 - max).exp() / z;
-                assert!((out[i].unknown_prob - want).abs() < 1e-6, "point {i}");
+                match out[i].unknown_prob {
+                    Some(got) => assert!((got - want).abs() < 1e-6, "point {i}"),
+                    None => assert_ne!(best.0, Assignment::Unknown, "point {i}"),
+                }
+                unknown += usize::from(best.0 == Assignment::Unknown);
             }
+            // Both kinds of point, and blocks of lanes with and without unknown points.
+            assert!(unknown > 0 && unknown < points.len(), "{unknown} unknown");
+            let blocks = out
+                .chunks(LANES)
+                .map(|b| b.iter().any(|a| a.unknown_prob.is_some()));
+            assert!(blocks.clone().any(|u| u) && blocks.clone().any(|u| !u));
         }
     }
 
@@ -607,15 +626,16 @@ mod tests {
             );
             r
         };
-        // a (stuff) wins over b (thing) and over U = −1.
+        // a (stuff) wins over b (thing) and over U = −1; no U probability is worked out.
         let r = run(-1.0);
         assert_eq!(r[0].assignment, Assignment::Stuff(0));
-        let e = |s: f32| s.exp();
-        let want = e(-1.0) / (e(-1.0) + e(-0.5) + e(-1.0 - 2f32.ln()));
-        assert!((r[0].unknown_prob - want).abs() < 1e-6);
-        // With U above both, the point is unknown.
+        assert_eq!(r[0].unknown_prob, None);
+        // With U above both, the point is unknown, with U's softmax probability.
         let r = run(-0.1);
         assert_eq!(r[0].assignment, Assignment::Unknown);
+        let e = |s: f32| s.exp();
+        let want = e(-0.1) / (e(-0.1) + e(-0.5) + e(-1.0 - 2f32.ln()));
+        assert!((r[0].unknown_prob.unwrap() - want).abs() < 1e-6);
     }
 
     #[test]

@@ -479,8 +479,16 @@ fn assemble(
             continue;
         }
         let (centroid, _, _) = centroid_and_height(pts, &members);
-        let score =
-            members.iter().map(|&i| assoc[i].unknown_prob).sum::<f32>() / members.len() as f32;
+        // Cluster members are points assigned Unknown, which all carry their U probability.
+        let score = members
+            .iter()
+            .map(|&i| {
+                assoc[i]
+                    .unknown_prob
+                    .expect("an unknown point has its U probability")
+            })
+            .sum::<f32>()
+            / members.len() as f32;
         instances.push(Instance {
             id: next_id,
             class_id: CLASS_UNKNOWN,
