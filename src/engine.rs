@@ -478,7 +478,7 @@ fn assemble(
         if members.len() < min_unknown_points.max(1) {
             continue;
         }
-        let (centroid, _, _) = centroid_and_height(pts, &members);
+        let spread = centroid_and_height(pts, &members);
         // Cluster members are points assigned Unknown, which all carry their U probability.
         let score = members
             .iter()
@@ -495,8 +495,8 @@ fn assemble(
             is_unknown: true,
             num_points: members.len() as u32,
             score,
-            centroid,
-            bbox: fit_box(pts, &members),
+            centroid: spread.0,
+            bbox: fit_box(pts, &members, spread),
         });
         for &i in &members {
             instance_ids[input_index[i] as usize] = next_id;
@@ -528,9 +528,10 @@ fn centroid_and_height(pts: &[[f32; 3]], members: &[usize]) -> ([f32; 3], f32, f
     (c.map(|v| (v / n) as f32), zmin, zmax)
 }
 
-/// A box around points, aligned with the principal axis of their horizontal spread.
-fn fit_box(pts: &[[f32; 3]], members: &[usize]) -> Box3 {
-    let (c, zmin, zmax) = centroid_and_height(pts, members);
+/// A box around points, aligned with the principal axis of their horizontal spread; `spread`
+/// is their [`centroid_and_height`].
+fn fit_box(pts: &[[f32; 3]], members: &[usize], spread: ([f32; 3], f32, f32)) -> Box3 {
+    let (c, zmin, zmax) = spread;
     let (mut sxx, mut syy, mut sxy) = (0f64, 0f64, 0f64);
     for &i in members {
         let (dx, dy) = ((pts[i][0] - c[0]) as f64, (pts[i][1] - c[1]) as f64);
