@@ -305,6 +305,8 @@ impl Candidates {
     }
 
     fn cell_of(&self, p: &[f32; 3]) -> usize {
+        // Through i32 (one conversion instruction on x86-64, where usize needs a fix-up); the
+        // value is at least 0, and saturates far above n − 1.
         let cell = |a: usize, n: usize| {
             (((p[a] - self.origin[a]) / CELL).max(0.0) as i32 as usize).min(n - 1)
         };
@@ -454,7 +456,8 @@ pub fn associate(
                 }
                 o.assignment = best.0;
             }
-            // The softmax probability of U, across points.
+            // The softmax probability of U, across points, for the unknown ones only: a block
+            // of lanes without any is passed over.
             for (b, block) in out.chunks_mut(LANES).enumerate() {
                 if block.iter().all(|o| o.assignment != Assignment::Unknown) {
                     for o in block {

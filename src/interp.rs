@@ -32,15 +32,17 @@ pub fn floor(u: f64) -> i64 {
 #[inline]
 pub fn axis_weights_clamped(u: f32, n: usize) -> [(usize, f32); 2] {
     let u = u.clamp(0.0, (n - 1) as f32);
-    // u ≥ 0, so truncation is the floor. At u = n − 1 the second weight is 0, and its index
-    // stays in range, so no corner needs a branch.
+    // u ≥ 0, so truncation is the floor (through i32: one instruction, and u ≤ n − 1 fits).
+    // At u = n − 1 the second weight is 0, and its index stays in range, so no corner needs a
+    // branch.
     let i0 = u as i32 as usize;
     let f = u - i0 as f32;
     [(i0, 1.0 - f), ((i0 + 1).min(n - 1), f)]
 }
 
 /// Continuous grid coordinate of a metric value `x` on an axis starting at `origin` with cells of
-/// `cell` metres: cell centres are at integer coordinates.
+/// `cell` metres: cell centres are at integer coordinates. It multiplies by `1 / cell`, which a
+/// loop over points computes once (for a power-of-two cell, exactly the quotient).
 #[inline]
 pub fn grid_coord(x: f32, origin: f32, cell: f32) -> f32 {
     (x - origin) * (1.0 / cell) - 0.5
