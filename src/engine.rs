@@ -368,18 +368,21 @@ impl Session {
             fr.features
                 .extend(fr.emb[i * f..(i + 1) * f].iter().map(|v| v * se));
         }
-        let labels = self
-            .dbscan
-            .run(&fr.features, 3 + f, inf.dbscan_eps, inf.dbscan_min_points)?;
-        let seg = assemble(
-            cfg,
-            newest.num_input,
+        // The thing instances need no clusters: they are put together on one thread while
+        // DBSCAN runs (which leaves threads idle in its serial steps).
+        let fr = &*fr;
+        let dbscan = &mut self.dbscan;
+        let (labels, mut seg) = rayon::join(
+            || dbscan.run(&fr.features, 3 + f, inf.dbscan_eps, inf.dbscan_min_points),
+            || assemble_things(cfg, newest.num_input, &fr.pts, &fr.idx, &anchors, &fr.assoc),
+        );
+        add_unknown_instances(
+            &mut seg,
             &fr.pts,
             &fr.idx,
-            &anchors,
             &fr.assoc,
             &fr.unknown,
-            labels,
+            labels?,
             inf.min_unknown_points,
         );
         let t_end = Instant::now();
@@ -410,24 +413,19 @@ impl Session {
     }
 }
 
-/// Per-point labels and the instance list from the association and the unknown clusters.
-#[allow(clippy::too_many_arguments)]
-fn assemble(
+/// Per-point classes from the association, and the thing instances (in anchor order, ids from
+/// 1) with their points' instance ids; [`add_unknown_instances`] adds the unknown ones.
+fn assemble_things(
     cfg: &ModelConfig,
     num_input: usize,
     pts: &[[f32; 3]],
     input_index: &[u32],
     anchors: &[Anchor],
     assoc: &[Association],
-    unknown: &[usize],
-    labels: &[i32],
-    min_unknown_points: usize,
 ) -> Segmentation {
     let mut class_ids = vec![CLASS_IGNORED; num_input];
     let mut instance_ids = vec![0u32; num_input];
     let num_things = cfg.num_things();
-
-    // Group member points: thing prototypes first (in anchor order), then unknown clusters.
     let mut thing_members: Vec<Vec<usize>> = vec![Vec::new(); anchors.len()];
     for (i, a) in assoc.iter().enumerate() {
         let o = input_index[i] as usize;
@@ -440,24 +438,16 @@ fn assemble(
             Assignment::Unknown => class_ids[o] = CLASS_UNKNOWN,
         }
     }
-    let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
-    let mut cluster_members: Vec<Vec<usize>> = vec![Vec::new(); n_clusters];
-    for (k, &l) in labels.iter().enumerate() {
-        if l != NOISE {
-            cluster_members[l as usize].push(unknown[k]);
-        }
-    }
-
     let mut instances = Vec::new();
-    let mut next_id = 1u32;
     for (t, members) in thing_members.iter().enumerate() {
         if members.is_empty() {
             continue;
         }
+        let id = instances.len() as u32 + 1;
         let a = &anchors[t];
         let (centroid, zmin, zmax) = centroid_and_height(pts, members);
         instances.push(Instance {
-            id: next_id,
+            id,
             class_id: a.class as i32,
             is_unknown: false,
             num_points: members.len() as u32,
@@ -470,14 +460,43 @@ fn assemble(
             },
         });
         for &i in members {
-            instance_ids[input_index[i] as usize] = next_id;
+            instance_ids[input_index[i] as usize] = id;
         }
-        next_id += 1;
+    }
+    Segmentation {
+        class_ids,
+        instance_ids,
+        instances,
+        timings: Timings::default(),
+        num_anchors: 0,
+        num_prototypes: 0,
+        embeddings: None,
+    }
+}
+
+/// Add the unknown clusters of at least `min_unknown_points` points to `seg` as instances,
+/// numbered on from its last; `labels` are DBSCAN's for the points `unknown`.
+fn add_unknown_instances(
+    seg: &mut Segmentation,
+    pts: &[[f32; 3]],
+    input_index: &[u32],
+    assoc: &[Association],
+    unknown: &[usize],
+    labels: &[i32],
+    min_unknown_points: usize,
+) {
+    let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
+    let mut cluster_members: Vec<Vec<usize>> = vec![Vec::new(); n_clusters];
+    for (k, &l) in labels.iter().enumerate() {
+        if l != NOISE {
+            cluster_members[l as usize].push(unknown[k]);
+        }
     }
     for members in cluster_members {
         if members.len() < min_unknown_points.max(1) {
             continue;
         }
+        let id = seg.instances.len() as u32 + 1;
         let spread = centroid_and_height(pts, &members);
         // Cluster members are points assigned Unknown, which all carry their U probability.
         let score = members
@@ -489,8 +508,8 @@ fn assemble(
             })
             .sum::<f32>()
             / members.len() as f32;
-        instances.push(Instance {
-            id: next_id,
+        seg.instances.push(Instance {
+            id,
             class_id: CLASS_UNKNOWN,
             is_unknown: true,
             num_points: members.len() as u32,
@@ -499,18 +518,8 @@ fn assemble(
             bbox: fit_box(pts, &members, spread),
         });
         for &i in &members {
-            instance_ids[input_index[i] as usize] = next_id;
+            seg.instance_ids[input_index[i] as usize] = id;
         }
-        next_id += 1;
-    }
-    Segmentation {
-        class_ids,
-        instance_ids,
-        instances,
-        timings: Timings::default(),
-        num_anchors: 0,
-        num_prototypes: 0,
-        embeddings: None,
     }
 }
 
