@@ -75,16 +75,20 @@ pub fn dbscan(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Resu
 /// DBSCAN with its working memory kept between calls (one per [`crate::Session`]).
 #[derive(Debug, Default)]
 pub struct Dbscan {
-    /// (cell, original index) of every point, sorted.
-    order: Vec<([i64; 3], u32)>,
+    /// (cell, original index) of every point; sorted where the cells do not pack into a u64.
+    coords: Vec<([i64; 3], u32)>,
     /// (packed cell, original index): what is sorted when the cells pack into a u64, and the
     /// radix sort's second buffer.
     keys: Vec<(u64, u32)>,
     keys_tmp: Vec<(u64, u32)>,
+    /// Per sorted position: the point's original index.
+    index: Vec<u32>,
     /// The features in sorted order.
     sorted: Vec<f32>,
-    /// Non-empty cells: (cell, first sorted position); one extra entry closes the last one.
-    cells: Vec<([i64; 3], u32)>,
+    /// The non-empty cells in sorted order, as packed keys or as coordinates.
+    cells: Cells,
+    /// Per non-empty cell: its first sorted position; one extra entry closes the last one.
+    cell_start: Vec<u32>,
     /// Per cell: where its neighbours are.
     runs: Vec<Runs>,
     /// Per cell: its first core's sorted position (or [`NO_CORE`]), and whether all its cores
@@ -127,7 +131,7 @@ impl Dbscan {
         self.number_clusters();
         self.attach_borders(dim, eps * eps);
         self.labels.resize(n, NOISE);
-        for (pos, &(_, i)) in self.order.iter().enumerate() {
+        for (pos, &i) in self.index.iter().enumerate() {
             self.labels[i as usize] = self.sorted_labels[pos].load(Relaxed);
         }
         Ok(&self.labels)
@@ -139,8 +143,8 @@ impl Dbscan {
         // whatever the rounding of their coordinates.
         let side = eps as f64 * (1.0 + 1e-6) / REACH as f64;
         let axes = grid_axes(features, dim);
-        self.order.clear();
-        self.order
+        self.coords.clear();
+        self.coords
             .par_extend(features.par_chunks_exact(dim).enumerate().map(|(i, p)| {
                 let mut c = [0i64; 3];
                 for (ck, &k) in c.iter_mut().zip(&axes) {
@@ -148,124 +152,125 @@ impl Dbscan {
                 }
                 (c, i as u32)
             }));
-        // Where the three axes' spans need at most 63 bits together, each cell packs into one
-        // u64 whose order is the cells' lexicographic order, and the (key, index) pairs sort by
-        // radix; the 32-byte ([i64; 3], index) sort stays for the rest.
-        let (lo, hi) = self.order.iter().fold(
-            ([i64::MAX; 3], [i64::MIN; 3]),
-            |(mut lo, mut hi), (c, _)| {
-                for a in 0..3 {
-                    lo[a] = lo[a].min(c[a]);
-                    hi[a] = hi[a].max(c[a]);
-                }
-                (lo, hi)
-            },
-        );
+        let (lo, hi) = self
+            .coords
+            .par_iter()
+            .fold(
+                || ([i64::MAX; 3], [i64::MIN; 3]),
+                |(mut lo, mut hi), (c, _)| {
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(c[a]);
+                        hi[a] = hi[a].max(c[a]);
+                    }
+                    (lo, hi)
+                },
+            )
+            .reduce(
+                || ([i64::MAX; 3], [i64::MIN; 3]),
+                |(lo, hi), (l, h)| {
+                    (
+                        std::array::from_fn(|a| lo[a].min(l[a])),
+                        std::array::from_fn(|a| hi[a].max(h[a])),
+                    )
+                },
+            );
+        // Each axis's field holds c − lo + REACH, in 0 ..= span + 2·REACH: a neighbour's cell,
+        // up to REACH away, stays inside its field, so its key is this key plus an offset.
         let bits = [0, 1, 2].map(|a| {
             hi[a]
                 .checked_sub(lo[a])
+                .and_then(|s| s.checked_add(2 * REACH as i64))
                 .map_or(u64::BITS, |s| u64::BITS - (s as u64).leading_zeros())
         });
+        self.index.clear();
+        self.cell_start.clear();
+        let n = self.coords.len();
         if bits.iter().sum::<u32>() <= 63 {
-            let pack =
-                |c: &[i64; 3]| (0..3).fold(0u64, |key, a| (key << bits[a]) | (c[a] - lo[a]) as u64);
+            // The packed keys' order is the cells' lexicographic order, and the (key, index)
+            // pairs sort by radix (the 32-byte (cell, index) sort is for the rest).
+            let shifts = [bits[1] + bits[2], bits[2], 0];
+            let pack = |c: &[i64; 3]| {
+                (0..3).fold(0u64, |key, a| {
+                    key | ((c[a] - lo[a] + REACH as i64) as u64) << shifts[a]
+                })
+            };
             self.keys.clear();
             self.keys
-                .par_extend(self.order.par_iter().map(|(c, i)| (pack(c), *i)));
+                .par_extend(self.coords.par_iter().map(|(c, i)| (pack(c), *i)));
             radix_sort(&mut self.keys, &mut self.keys_tmp, bits.iter().sum());
-            self.order
-                .par_iter_mut()
-                .zip(self.keys.par_iter())
-                .for_each(|(o, &(key, i))| {
-                    let field = |a: usize| {
-                        let shift: u32 = bits[a + 1..].iter().sum();
-                        lo[a] + ((key >> shift) & ((1u64 << bits[a]) - 1)) as i64
-                    };
-                    *o = ([field(0), field(1), field(2)], i);
-                });
+            self.index.par_extend(self.keys.par_iter().map(|&(_, i)| i));
+            let mut cells = match std::mem::take(&mut self.cells) {
+                Cells::Packed { keys, .. } => keys,
+                Cells::Wide(_) => Vec::new(),
+            };
+            cells.clear();
+            for (pos, &(key, _)) in self.keys.iter().enumerate() {
+                if cells.last() != Some(&key) {
+                    cells.push(key);
+                    self.cell_start.push(pos as u32);
+                }
+            }
+            self.cells = Cells::Packed {
+                keys: cells,
+                shifts,
+            };
         } else {
-            self.order.par_sort_unstable();
+            self.coords.par_sort_unstable();
+            self.index
+                .par_extend(self.coords.par_iter().map(|&(_, i)| i));
+            let mut cells = match std::mem::take(&mut self.cells) {
+                Cells::Wide(cells) => cells,
+                Cells::Packed { .. } => Vec::new(),
+            };
+            cells.clear();
+            for (pos, &(c, _)) in self.coords.iter().enumerate() {
+                if cells.last() != Some(&c) {
+                    cells.push(c);
+                    self.cell_start.push(pos as u32);
+                }
+            }
+            self.cells = Cells::Wide(cells);
         }
+        self.cell_start.push(n as u32);
         let stride = padded(dim);
-        self.sorted.resize(self.order.len() * stride, 0.0);
+        self.sorted.resize(n * stride, 0.0);
         self.sorted
             .par_chunks_mut(stride * 256)
-            .zip(self.order.par_chunks(256))
-            .for_each(|(dst, order)| {
-                for (d, &(_, i)) in dst.chunks_exact_mut(stride).zip(order) {
+            .zip(self.index.par_chunks(256))
+            .for_each(|(dst, index)| {
+                for (d, &i) in dst.chunks_exact_mut(stride).zip(index) {
                     d[..dim].copy_from_slice(&features[i as usize * dim..][..dim]);
                     d[dim..].fill(0.0);
                 }
             });
-        self.cells.clear();
-        for (pos, &(c, _)) in self.order.iter().enumerate() {
-            if self.cells.last().is_none_or(|&(last, _)| last != c) {
-                self.cells.push((c, pos as u32));
-            }
-        }
-        self.cells.push(([i64::MAX; 3], self.order.len() as u32));
-        let n = self.order.len();
         resize_with(&mut self.core, n, || AtomicBool::new(false));
         resize_with(&mut self.parent, n, || AtomicU32::new(0));
         resize_with(&mut self.sorted_labels, n, || AtomicI32::new(NOISE));
     }
 
     /// For every cell, the (at most (2·REACH + 1)²) runs of sorted cells that hold every point
-    /// of the (2·REACH + 1)³ cells around it. Cells with the same first two coordinates
-    /// are contiguous in sorted order, and each column offset maps the sorted cells to
-    /// increasing keys, so one forward sweep per offset finds all bounds (after one binary
-    /// search per chunk).
+    /// of the (2·REACH + 1)³ cells around it.
     fn find_runs(&mut self) {
-        const CHUNK: usize = 512;
-        let cells = &self.cells[..self.cells.len() - 1];
-        // Written in place (no per-chunk vectors: a stream reuses the buffer).
         self.runs.clear();
-        self.runs.resize(cells.len(), Runs::default());
-        self.runs
-            .par_chunks_mut(CHUNK)
-            .zip(cells.par_chunks(CHUNK))
-            .for_each(|(out, chunk)| {
-                // The point's own column first: core counting usually stops inside it.
-                let r = REACH as i64;
-                let columns = std::iter::once((0, 0)).chain(
-                    (-r..=r)
-                        .flat_map(|dx| (-r..=r).map(move |dy| (dx, dy)))
-                        .filter(|&d| d != (0, 0)),
-                );
-                for (dx, dy) in columns {
-                    {
-                        let key = |c: &[i64; 3], dz: i64| {
-                            [
-                                c[0].saturating_add(dx),
-                                c[1].saturating_add(dy),
-                                c[2].saturating_add(dz),
-                            ]
-                        };
-                        let lo0 = key(&chunk[0].0, -r);
-                        let mut a = cells.partition_point(|&(k, _)| k < lo0);
-                        let mut b = a;
-                        for (o, &(c, _)) in out.iter_mut().zip(chunk) {
-                            let (lo, hi) = (key(&c, -r), key(&c, r));
-                            while a < cells.len() && cells[a].0 < lo {
-                                a += 1;
-                            }
-                            b = b.max(a);
-                            while b < cells.len() && cells[b].0 <= hi {
-                                b += 1;
-                            }
-                            if a < b {
-                                o.runs[o.len as usize] = (a as u32, b as u32);
-                                o.len += 1;
-                            }
-                        }
-                    }
-                }
-            });
+        self.runs.resize(self.cell_start.len() - 1, Runs::default());
+        match &self.cells {
+            Cells::Packed { keys, shifts } => {
+                let shifts = *shifts;
+                // Inside the fields (see `sort`), moving by d is adding d's fields, modulo
+                // 2^64 for negative ones.
+                find_runs(keys, &mut self.runs, |&key, d| {
+                    (0..3).fold(key, |k, a| k.wrapping_add((d[a] as u64) << shifts[a]))
+                });
+            }
+            Cells::Wide(cells) => find_runs(cells, &mut self.runs, |c, d| {
+                std::array::from_fn(|a| c[a].saturating_add(d[a]))
+            }),
+        }
     }
 
     /// The sorted positions of the points of a run of cells `[a, b)`.
     fn span(&self, (a, b): (u32, u32)) -> std::ops::Range<usize> {
-        self.cells[a as usize].1 as usize..self.cells[b as usize].1 as usize
+        self.cell_start[a as usize] as usize..self.cell_start[b as usize] as usize
     }
 
     /// The sorted positions of cell `ci`'s points.
@@ -514,7 +519,7 @@ impl Dbscan {
 
     /// Label the core points: components numbered by their lowest original index.
     fn number_clusters(&mut self) {
-        let n = self.order.len();
+        let n = self.index.len();
         // first[root] = the lowest original index among the component's cores.
         let mut first = std::mem::take(&mut self.first);
         resize_with(&mut first, n, || AtomicU32::new(u32::MAX));
@@ -527,7 +532,7 @@ impl Dbscan {
             this.sorted_labels[pos].store(NOISE, Relaxed);
             if this.core[pos].load(Relaxed) {
                 let r = this.find(pos as u32) as usize;
-                first[r].fetch_min(this.order[pos].1, Relaxed);
+                first[r].fetch_min(this.index[pos], Relaxed);
             }
         });
         roots.clear();
@@ -573,6 +578,67 @@ impl Dbscan {
             }
         });
     }
+}
+
+/// The non-empty cells of a [`Dbscan`] grid, in sorted order.
+#[derive(Debug)]
+enum Cells {
+    /// Each cell packed into one u64 (the usual case): its three fields, each `c − lo + REACH`
+    /// of its axis, at these shifts.
+    Packed { keys: Vec<u64>, shifts: [u32; 3] },
+    /// Coordinates, where the three axes' spans need more than 63 bits together.
+    Wide(Vec<[i64; 3]>),
+}
+
+impl Default for Cells {
+    fn default() -> Self {
+        Self::Packed {
+            keys: Vec::new(),
+            shifts: [0; 3],
+        }
+    }
+}
+
+/// The neighbour runs of every cell of `cells` (sorted keys, `moved(key, d)` the key of the
+/// cell d away) into `out`. Cells with the same first two coordinates are contiguous in sorted
+/// order, and each column offset maps the sorted cells to increasing keys, so one forward sweep
+/// per offset finds all bounds (after one binary search per chunk).
+fn find_runs<K: Copy + Ord + Send + Sync>(
+    cells: &[K],
+    out: &mut [Runs],
+    moved: impl Fn(&K, [i64; 3]) -> K + Sync,
+) {
+    const CHUNK: usize = 512;
+    let r = REACH as i64;
+    out.par_chunks_mut(CHUNK)
+        .zip(cells.par_chunks(CHUNK))
+        .for_each(|(out, chunk)| {
+            // The point's own column first: core counting usually stops inside it.
+            let columns = std::iter::once((0, 0)).chain(
+                (-r..=r)
+                    .flat_map(|dx| (-r..=r).map(move |dy| (dx, dy)))
+                    .filter(|&d| d != (0, 0)),
+            );
+            for (dx, dy) in columns {
+                let lo0 = moved(&chunk[0], [dx, dy, -r]);
+                let mut a = cells.partition_point(|k| *k < lo0);
+                let mut b = a;
+                for (o, c) in out.iter_mut().zip(chunk) {
+                    let (lo, hi) = (moved(c, [dx, dy, -r]), moved(c, [dx, dy, r]));
+                    while a < cells.len() && cells[a] < lo {
+                        a += 1;
+                    }
+                    b = b.max(a);
+                    while b < cells.len() && cells[b] <= hi {
+                        b += 1;
+                    }
+                    if a < b {
+                        o.runs[o.len as usize] = (a as u32, b as u32);
+                        o.len += 1;
+                    }
+                }
+            }
+        });
 }
 
 /// Sort (key, index) pairs by the low `bits` bits of the key, stably (least significant digit
