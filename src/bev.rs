@@ -42,6 +42,156 @@ unsafe fn splat_band(
     out: *mut f32,
     rows: std::ops::Range<usize>,
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        let whole = points.len() / 8 * 8;
+        // SAFETY: the CPU has AVX2; the caller's promise is passed on. The points go in their
+        // order: the blocks of 8, then the rest.
+        unsafe {
+            splat_band_avx2(cfg, &points[..whole], to_newest, out, rows.clone());
+            splat_band_scalar(cfg, &points[whole..], to_newest, out, rows);
+        }
+        return;
+    }
+    // SAFETY: the caller's promise.
+    unsafe { splat_band_scalar(cfg, points, to_newest, out, rows) }
+}
+
+/// [`splat_band`] for a whole number of blocks of 8 points: the transform, the region test
+/// and every corner's index and weight for 8 points at a time in AVX2 registers, then the adds
+/// point by point in order. The same operations in the same order as
+/// [`splat_band_scalar`] (no FMA), so the same sums to the last bit.
+///
+/// # Safety
+/// As [`splat_band`], on a CPU with AVX2, with `points.len()` a multiple of 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn splat_band_avx2(
+    cfg: &ModelConfig,
+    points: &[[f32; 3]],
+    to_newest: Option<&[[f32; 4]; 3]>,
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
+    use std::arch::x86_64::*;
+    let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
+    let (v, vz) = (cfg.voxel_size, cfg.z_step());
+    let all_rows = rows == (0..h);
+    let roi = &cfg.roi;
+    let set = |x: f32| _mm256_set1_ps(x);
+    // `grid_coord` and `inside_weights` in 8 lanes: the corner indices (clamped) and weights.
+    let axis = |p: __m256, origin: f32, cell: f32, n: usize| {
+        let u = _mm256_sub_ps(
+            _mm256_mul_ps(_mm256_sub_ps(p, set(origin)), set(1.0 / cell)),
+            set(0.5),
+        );
+        // u + 1 > 0 inside the region, so truncation is the floor.
+        let i0 = _mm256_sub_epi32(
+            _mm256_cvttps_epi32(_mm256_add_ps(u, set(1.0))),
+            _mm256_set1_epi32(1),
+        );
+        let f = _mm256_sub_ps(u, _mm256_cvtepi32_ps(i0));
+        let last = _mm256_set1_epi32(n as i32 - 1);
+        let zero = _mm256_setzero_ps();
+        // i0 ≥ 0 ⇔ i0 > −1; i0 < last ⇔ last > i0.
+        let ok0 = _mm256_castsi256_ps(_mm256_cmpgt_epi32(i0, _mm256_set1_epi32(-1)));
+        let ok1 = _mm256_castsi256_ps(_mm256_cmpgt_epi32(last, i0));
+        let w0 = _mm256_blendv_ps(zero, _mm256_sub_ps(set(1.0), f), ok0);
+        let w1 = _mm256_blendv_ps(zero, f, ok1);
+        let idx0 = _mm256_max_epi32(i0, _mm256_setzero_si256());
+        let idx1 = _mm256_min_epi32(_mm256_add_epi32(i0, _mm256_set1_epi32(1)), last);
+        ([idx0, idx1], [w0, w1])
+    };
+    let transform = |m: &[f32; 4], x: __m256, y: __m256, zz: __m256| {
+        _mm256_add_ps(
+            _mm256_add_ps(
+                _mm256_add_ps(_mm256_mul_ps(set(m[0]), x), _mm256_mul_ps(set(m[1]), y)),
+                _mm256_mul_ps(set(m[2]), zz),
+            ),
+            set(m[3]),
+        )
+    };
+    let in_range = |p: __m256, r: [f32; 2]| {
+        _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_GE_OQ>(p, set(r[0])),
+            _mm256_cmp_ps::<_CMP_LT_OQ>(p, set(r[1])),
+        )
+    };
+    let (hh, ww) = (_mm256_set1_epi32(h as i32), _mm256_set1_epi32(w as i32));
+    for block in points.chunks_exact(8) {
+        let (mut qx, mut qy, mut qz) = ([0f32; 8], [0f32; 8], [0f32; 8]);
+        for (k, q) in block.iter().enumerate() {
+            (qx[k], qy[k], qz[k]) = (q[0], q[1], q[2]);
+        }
+        let (qx, qy, qz) = (
+            _mm256_loadu_ps(qx.as_ptr()),
+            _mm256_loadu_ps(qy.as_ptr()),
+            _mm256_loadu_ps(qz.as_ptr()),
+        );
+        let (px, py, pz) = match to_newest {
+            Some(m) => (
+                transform(&m[0], qx, qy, qz),
+                transform(&m[1], qx, qy, qz),
+                transform(&m[2], qx, qy, qz),
+            ),
+            None => (qx, qy, qz),
+        };
+        let inside = _mm256_and_ps(
+            _mm256_and_ps(in_range(px, roi.x), in_range(py, roi.y)),
+            in_range(pz, roi.z),
+        );
+        let mask = _mm256_movemask_ps(inside);
+        if mask == 0 {
+            continue;
+        }
+        let (xi, xw) = axis(px, roi.x[0], v, w);
+        let (yi, yw) = axis(py, roi.y[0], v, h);
+        let (zi, zw) = axis(pz, roi.z[0], vz, z);
+        // Corner c = (y, z, x) bits, the scalar loop's order: index (zi·h + yi)·w + xi and
+        // weight (wz·wy)·wx.
+        let mut index = [[0i32; 8]; 8];
+        let mut weight = [[0f32; 8]; 8];
+        let mut row_y = [[0i32; 8]; 2];
+        for a in 0..2 {
+            _mm256_storeu_si256(row_y[a].as_mut_ptr().cast(), yi[a]);
+            for b in 0..2 {
+                let row =
+                    _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(zi[b], hh), yi[a]), ww);
+                let wzy = _mm256_mul_ps(zw[b], yw[a]);
+                for c in 0..2 {
+                    let corner = a * 4 + b * 2 + c;
+                    _mm256_storeu_si256(
+                        index[corner].as_mut_ptr().cast(),
+                        _mm256_add_epi32(row, xi[c]),
+                    );
+                    _mm256_storeu_ps(weight[corner].as_mut_ptr(), _mm256_mul_ps(wzy, xw[c]));
+                }
+            }
+        }
+        for k in (0..8).filter(|k| mask & (1 << k) != 0) {
+            for corner in 0..8 {
+                if !all_rows && !rows.contains(&(row_y[corner / 4][k] as usize)) {
+                    continue;
+                }
+                // SAFETY: every index is clamped into the block (zi < z, yi < h, xi < w), and
+                // its row is in this task's band.
+                unsafe { *out.add(index[corner][k] as usize) += weight[corner][k] };
+            }
+        }
+    }
+}
+
+/// [`splat_band`] point by point.
+///
+/// # Safety
+/// As [`splat_band`].
+unsafe fn splat_band_scalar(
+    cfg: &ModelConfig,
+    points: &[[f32; 3]],
+    to_newest: Option<&[[f32; 4]; 3]>,
+    out: *mut f32,
+    rows: std::ops::Range<usize>,
+) {
     let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
     let (v, vz) = (cfg.voxel_size, cfg.z_step());
     let all_rows = rows == (0..h);
@@ -284,6 +434,62 @@ mod tests {
                     })
                     .fold(0.0, f32::max);
                 assert!(worst < 1e-4, "{threads} threads, {count} sweeps: {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn vector_splat_adds_the_same_floats_as_the_scalar_loop() {
+        // On a CPU without AVX2 both sides are the scalar loop, and this only checks it against
+        // itself.
+        for cfg in [ModelConfig::tiny(), ModelConfig::paper()] {
+            let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
+            let roi = cfg.roi;
+            let mut rng = crate::rng::SplitMix64::new(11);
+            let span = |r: [f32; 2], t: f64| r[0] + (r[1] - r[0]) * t as f32;
+            // Random points a little beyond the region on every side, points on cell centres
+            // and edges, on the region's bounds (the upper ones outside), and non-finite ones;
+            // 1,003 of them, so that the last 3 go point by point.
+            let mut pts: Vec<[f32; 3]> = (0..960)
+                .map(|_| {
+                    let t = |rng: &mut crate::rng::SplitMix64| rng.range(-0.05, 1.05);
+                    [span(roi.x, t(&mut rng)), span(roi.y, t(&mut rng)), span(roi.z, t(&mut rng))]
+                })
+                .collect();
+            for i in 0..40 {
+                let c = i as f32 * 0.5 * cfg.voxel_size;
+                pts.push([roi.x[0] + c, roi.y[0] + c, roi.z[0] + c * 0.1]);
+            }
+            pts.extend([
+                [roi.x[0], roi.y[0], roi.z[0]],
+                [roi.x[1], 0.0, 0.0],
+                [0.0, roi.y[1], 0.0],
+                [0.0, 0.0, roi.z[1]],
+                [f32::NAN, 0.0, 0.0],
+                [0.0, f32::INFINITY, 0.0],
+                [1.0, 2.0, f32::NEG_INFINITY],
+            ]);
+            pts.truncate(1003);
+            let (s, c) = 0.3f32.sin_cos();
+            let moved = [[c, -s, 0.0, 1.5], [s, c, 0.0, -0.7], [0.0, 0.0, 1.0, 0.1]];
+            let block = z * h * w;
+            for to_newest in [None, Some(&moved)] {
+                for rows in [0..h, 0..h / 2, h / 3..h] {
+                    let mut got = vec![0.0f32; block];
+                    let mut want = vec![0.0f32; block];
+                    // SAFETY: one Z×H×W block each, written by this thread alone.
+                    unsafe {
+                        splat_band(&cfg, &pts, to_newest, got.as_mut_ptr(), rows.clone());
+                        splat_band_scalar(&cfg, &pts, to_newest, want.as_mut_ptr(), rows.clone());
+                    }
+                    assert!(want.iter().sum::<f32>() > 100.0, "most points land");
+                    let differ = got
+                        .iter()
+                        .zip(&want)
+                        .filter(|(a, b)| a.to_bits() != b.to_bits())
+                        .count();
+                    assert_eq!(differ, 0, "{} rows {rows:?}", cfg.name);
+                }
             }
         }
     }
