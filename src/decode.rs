@@ -228,50 +228,149 @@ pub fn point_embeddings(
     out: &mut Vec<f32>,
 ) {
     let (h, w) = cfg.feature_hw();
-    let (f, z) = (cfg.embedding_dim, cfg.z_bins);
-    let c = f * z;
-    let (cell, z_step) = (cfg.feature_cell(), cfg.z_step());
+    let f = cfg.embedding_dim;
+    assert_eq!(point_hwc.len(), h * w * f * cfg.z_bins, "point map size");
     out.clear();
     out.resize(points.len() * f, 0.0);
-    // Chunks of points per task, and channels in blocks of 8 accumulated over the (at most 8)
-    // corners in registers.
+    // Chunks of points per task.
     const CHUNK: usize = 512;
     out.par_chunks_mut(f * CHUNK)
         .zip(points.par_chunks(CHUNK))
         .for_each(|(dst, pts)| {
-            for (dst, p) in dst.chunks_exact_mut(f).zip(pts) {
-                let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
-                let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
-                let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], z_step), z);
-                // All 8 corners, always in range (a weight may be 0).
-                let mut corners = [(0usize, 0f32); 8];
-                let mut at = 0;
-                for (yi, wy) in ys {
-                    for (xi, wx) in xs {
-                        for (zi, wz) in zs {
-                            corners[at] = ((yi * w + xi) * c + zi * f, wy * wx * wz);
-                            at += 1;
-                        }
-                    }
-                }
-                for (b, d) in dst.chunks_mut(8).enumerate() {
-                    let mut acc = [0f32; 8];
-                    for &(at, wgt) in &corners {
-                        let src = &point_hwc[at + 8 * b..][..d.len()];
-                        if let Ok(src) = <&[f32; 8]>::try_from(src) {
-                            for k in 0..8 {
-                                acc[k] += wgt * src[k];
-                            }
-                        } else {
-                            for (a, s) in acc.iter_mut().zip(src) {
-                                *a += wgt * s;
-                            }
-                        }
-                    }
-                    d.copy_from_slice(&acc[..d.len()]);
+            #[cfg(target_arch = "x86_64")]
+            if f % 8 == 0 && std::arch::is_x86_feature_detected!("avx2") {
+                let whole = pts.len() / 8 * 8;
+                let (head, tail) = dst.split_at_mut(whole * f);
+                // SAFETY: the CPU has AVX2; F is a whole number of 8-float blocks, and the
+                // point map has its size (checked above).
+                unsafe { embed_avx2(cfg, point_hwc, &pts[..whole], head) };
+                embed_scalar(cfg, point_hwc, &pts[whole..], tail);
+                return;
+            }
+            embed_scalar(cfg, point_hwc, pts, dst);
+        });
+}
+
+/// [`point_embeddings`] of `pts` into `dst` point by point: channels in blocks of 8
+/// accumulated over the 8 corners (all always in range; a weight may be 0).
+fn embed_scalar(cfg: &ModelConfig, point_hwc: &[f32], pts: &[[f32; 3]], dst: &mut [f32]) {
+    let (h, w) = cfg.feature_hw();
+    let (f, z) = (cfg.embedding_dim, cfg.z_bins);
+    let c = f * z;
+    let (cell, z_step) = (cfg.feature_cell(), cfg.z_step());
+    for (dst, p) in dst.chunks_exact_mut(f).zip(pts) {
+        let xs = axis_weights_clamped(grid_coord(p[0], cfg.roi.x[0], cell), w);
+        let ys = axis_weights_clamped(grid_coord(p[1], cfg.roi.y[0], cell), h);
+        let zs = axis_weights_clamped(grid_coord(p[2], cfg.roi.z[0], z_step), z);
+        let mut corners = [(0usize, 0f32); 8];
+        let mut at = 0;
+        for (yi, wy) in ys {
+            for (xi, wx) in xs {
+                for (zi, wz) in zs {
+                    corners[at] = ((yi * w + xi) * c + zi * f, wy * wx * wz);
+                    at += 1;
                 }
             }
-        });
+        }
+        for (b, d) in dst.chunks_mut(8).enumerate() {
+            let mut acc = [0f32; 8];
+            for &(at, wgt) in &corners {
+                let src = &point_hwc[at + 8 * b..][..d.len()];
+                if let Ok(src) = <&[f32; 8]>::try_from(src) {
+                    for k in 0..8 {
+                        acc[k] += wgt * src[k];
+                    }
+                } else {
+                    for (a, s) in acc.iter_mut().zip(src) {
+                        *a += wgt * s;
+                    }
+                }
+            }
+            d.copy_from_slice(&acc[..d.len()]);
+        }
+    }
+}
+
+/// [`embed_scalar`] for blocks of 8 points: grid coordinates, clamps, floors, weights and
+/// corner offsets for 8 points at a time in AVX2 registers, then each point's 8 corners
+/// accumulated in 8-float blocks. The same operations in the same order as the scalar loop
+/// (no FMA), so the same embeddings to the last bit.
+///
+/// # Safety
+/// The CPU has AVX2; `pts.len()` is a multiple of 8, F of 8, and `point_hwc` holds h·w·Z·F
+/// floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn embed_avx2(cfg: &ModelConfig, point_hwc: &[f32], pts: &[[f32; 3]], dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (h, w) = cfg.feature_hw();
+    let (f, z) = (cfg.embedding_dim, cfg.z_bins);
+    let c = f * z;
+    let (cell, z_step) = (cfg.feature_cell(), cfg.z_step());
+    let set = |x: f32| _mm256_set1_ps(x);
+    // `axis_weights_clamped(grid_coord(p, origin, cell), n)` in 8 lanes.
+    let axis = |p: __m256, origin: f32, cell: f32, n: usize| {
+        let u = _mm256_sub_ps(
+            _mm256_mul_ps(_mm256_sub_ps(p, set(origin)), set(1.0 / cell)),
+            set(0.5),
+        );
+        // f32::clamp: below the low end, the low end; above the high end, the high end.
+        let (lo, hi) = (set(0.0), set((n - 1) as f32));
+        let u = _mm256_blendv_ps(u, lo, _mm256_cmp_ps::<_CMP_LT_OQ>(u, lo));
+        let u = _mm256_blendv_ps(u, hi, _mm256_cmp_ps::<_CMP_GT_OQ>(u, hi));
+        let i0 = _mm256_cvttps_epi32(u);
+        let frac = _mm256_sub_ps(u, _mm256_cvtepi32_ps(i0));
+        let i1 = _mm256_min_epi32(
+            _mm256_add_epi32(i0, _mm256_set1_epi32(1)),
+            _mm256_set1_epi32(n as i32 - 1),
+        );
+        ([i0, i1], [_mm256_sub_ps(set(1.0), frac), frac])
+    };
+    let (ww, cc, ff) = (
+        _mm256_set1_epi32(w as i32),
+        _mm256_set1_epi32(c as i32),
+        _mm256_set1_epi32(f as i32),
+    );
+    let map = point_hwc.as_ptr();
+    for (block, out) in pts.chunks_exact(8).zip(dst.chunks_exact_mut(8 * f)) {
+        let (mut qx, mut qy, mut qz) = ([0f32; 8], [0f32; 8], [0f32; 8]);
+        for (k, q) in block.iter().enumerate() {
+            (qx[k], qy[k], qz[k]) = (q[0], q[1], q[2]);
+        }
+        let (xi, xw) = axis(_mm256_loadu_ps(qx.as_ptr()), cfg.roi.x[0], cell, w);
+        let (yi, yw) = axis(_mm256_loadu_ps(qy.as_ptr()), cfg.roi.y[0], cell, h);
+        let (zi, zw) = axis(_mm256_loadu_ps(qz.as_ptr()), cfg.roi.z[0], z_step, z);
+        // Corner (y, x, z), the scalar loop's order: offset (yi·w + xi)·c + zi·f, weight
+        // (wy·wx)·wz.
+        let mut offset = [[0i32; 8]; 8];
+        let mut weight = [[0f32; 8]; 8];
+        for a in 0..2 {
+            for b in 0..2 {
+                let pixel =
+                    _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(yi[a], ww), xi[b]), cc);
+                let wyx = _mm256_mul_ps(yw[a], xw[b]);
+                for e in 0..2 {
+                    let corner = a * 4 + b * 2 + e;
+                    let at = _mm256_add_epi32(pixel, _mm256_mullo_epi32(zi[e], ff));
+                    _mm256_storeu_si256(offset[corner].as_mut_ptr().cast(), at);
+                    _mm256_storeu_ps(weight[corner].as_mut_ptr(), _mm256_mul_ps(wyx, zw[e]));
+                }
+            }
+        }
+        for (k, d) in out.chunks_exact_mut(f).enumerate() {
+            for (bi, d) in d.chunks_exact_mut(8).enumerate() {
+                let mut acc = _mm256_setzero_ps();
+                for corner in 0..8 {
+                    // SAFETY: the indices are clamped into the map, so each corner's F
+                    // channels (and this block of 8 of them) lie inside it.
+                    let src =
+                        unsafe { _mm256_loadu_ps(map.add(offset[corner][k] as usize + 8 * bi)) };
+                    acc = _mm256_add_ps(acc, _mm256_mul_ps(set(weight[corner][k]), src));
+                }
+                _mm256_storeu_ps(d.as_mut_ptr(), acc);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -385,6 +484,50 @@ mod tests {
         for (k, got) in e.iter().enumerate() {
             let want = u + 10.0 * v + 100.0 * wz + 1000.0 * k as f32;
             assert!((got - want).abs() < 1e-2, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn vector_point_embeddings_are_the_scalar_ones_to_the_bit() {
+        // On a CPU without AVX2 both sides are the scalar loop. F = 8 (`default`), 16, and 12
+        // (not whole 8-float blocks: the scalar loop throughout).
+        for f in [8, 16, 12] {
+            let mut cfg = ModelConfig::default_preset();
+            cfg.embedding_dim = f;
+            let (h, w) = cfg.feature_hw();
+            let mut rng = crate::rng::SplitMix64::new(f as u64);
+            let map: Vec<f32> = (0..h * w * cfg.z_bins * f)
+                .map(|_| rng.range(-3.0, 3.0) as f32)
+                .collect();
+            let roi = cfg.roi;
+            let span = |r: [f32; 2], t: f64| r[0] + (r[1] - r[0]) * t as f32;
+            // Beyond the region on every side too, where the clamps hold the corners at the
+            // edge; 1,003 points, so that chunks end part-way through a block of 8.
+            let mut pts: Vec<[f32; 3]> = (0..1000)
+                .map(|_| {
+                    let t = |rng: &mut crate::rng::SplitMix64| rng.range(-0.1, 1.1);
+                    [
+                        span(roi.x, t(&mut rng)),
+                        span(roi.y, t(&mut rng)),
+                        span(roi.z, t(&mut rng)),
+                    ]
+                })
+                .collect();
+            pts.extend([
+                [roi.x[0], roi.y[0], roi.z[0]],
+                [roi.x[1], roi.y[1], roi.z[1]],
+                [-0.0; 3],
+            ]);
+            let mut got = Vec::new();
+            point_embeddings(&cfg, &map, &pts, &mut got);
+            let mut want = vec![0.0; pts.len() * f];
+            embed_scalar(&cfg, &map, &pts, &mut want);
+            let differ = got
+                .iter()
+                .zip(&want)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!((got.len(), differ), (want.len(), 0), "F = {f}");
         }
     }
 }
