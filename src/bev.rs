@@ -453,7 +453,11 @@ mod tests {
             let mut pts: Vec<[f32; 3]> = (0..960)
                 .map(|_| {
                     let t = |rng: &mut crate::rng::SplitMix64| rng.range(-0.05, 1.05);
-                    [span(roi.x, t(&mut rng)), span(roi.y, t(&mut rng)), span(roi.z, t(&mut rng))]
+                    [
+                        span(roi.x, t(&mut rng)),
+                        span(roi.y, t(&mut rng)),
+                        span(roi.z, t(&mut rng)),
+                    ]
                 })
                 .collect();
             for i in 0..40 {
