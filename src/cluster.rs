@@ -290,6 +290,10 @@ impl Dbscan {
     }
 
     fn mark_cores(&self, dim: usize, eps2: f32, min_points: usize) {
+        // Blocks of 8 neighbours 16 floats each (up to 16 dimensions: eq. (2)'s 3 + 8) are
+        // counted 8 at a time in AVX2 registers where the CPU has it.
+        #[cfg(target_arch = "x86_64")]
+        let eight = padded(dim) == 16 && std::arch::is_x86_feature_detected!("avx2");
         (0..self.runs.len()).into_par_iter().for_each(|ci| {
             let (points, runs) = self.cell(ci);
             for i in points {
@@ -304,6 +308,19 @@ impl Dbscan {
                     } = self.span(run);
                     while j < hi {
                         let end = (j + 8).min(hi);
+                        #[cfg(target_arch = "x86_64")]
+                        if eight && end - j == 8 {
+                            // SAFETY: AVX2 is there; p and the 8 points from j on are
+                            // 16-float rows of the sorted copy.
+                            count +=
+                                unsafe { within_16x8(p, &self.sorted[j * 16..(j + 8) * 16], eps2) }
+                                    as usize;
+                            if count >= min_points {
+                                break 'search;
+                            }
+                            j = end;
+                            continue;
+                        }
                         for q in j..end {
                             count += usize::from(sq_dist(p, self.point(dim, q)) <= eps2);
                         }
@@ -578,6 +595,44 @@ impl Dbscan {
             }
         });
     }
+}
+
+/// How many of the 8 points `q` (16 floats each) lie within `eps2` (squared) of `p` (16
+/// floats): the distances of [`sq_dist`] (each the same float: both halves' squares per lane,
+/// added, then the lanes summed as its tree, here 8 points at once), compared in one register.
+///
+/// # Safety
+/// The CPU has AVX2; `p` holds 16 floats and `q` 128.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn within_16x8(p: &[f32], q: &[f32], eps2: f32) -> u32 {
+    use std::arch::x86_64::*;
+    assert!(p.len() == 16 && q.len() == 128);
+    let (p0, p1) = (
+        _mm256_loadu_ps(p.as_ptr()),
+        _mm256_loadu_ps(p.as_ptr().add(8)),
+    );
+    // Per point, lane k: (p_k − q_k)² + (p_{k+8} − q_{k+8})², as sq_dist's accumulator.
+    let acc = |j: usize| {
+        let r = q.as_ptr().add(16 * j);
+        let d0 = _mm256_sub_ps(p0, _mm256_loadu_ps(r));
+        let d1 = _mm256_sub_ps(p1, _mm256_loadu_ps(r.add(8)));
+        _mm256_add_ps(_mm256_mul_ps(d0, d0), _mm256_mul_ps(d1, d1))
+    };
+    // sq_dist's tree: b = (a0 + a4, a1 + a5, a2 + a6, a3 + a7), then (b0 + b1) + (b2 + b3).
+    // Points j and j + 1 side by side: their halves added gives both b's; two horizontal adds
+    // finish four points per 128-bit lane.
+    let pair = |j: usize| {
+        let (a, b) = (acc(j), acc(j + 1));
+        let lo = _mm256_permute2f128_ps::<0x20>(a, b);
+        let hi = _mm256_permute2f128_ps::<0x31>(a, b);
+        _mm256_add_ps(lo, hi)
+    };
+    let (b01, b23, b45, b67) = (pair(0), pair(2), pair(4), pair(6));
+    let d = _mm256_hadd_ps(_mm256_hadd_ps(b01, b23), _mm256_hadd_ps(b45, b67));
+    // Lanes hold points 0, 2, 4, 6, 1, 3, 5, 7: only the count matters.
+    let within = _mm256_cmp_ps::<_CMP_LE_OQ>(d, _mm256_set1_ps(eps2));
+    (_mm256_movemask_ps(within) as u32).count_ones()
 }
 
 /// The non-empty cells of a [`Dbscan`] grid, in sorted order.
