@@ -273,6 +273,17 @@ impl Candidates {
             for (d, &t) in d.iter_mut().zip(list) {
                 *d = d2(t);
             }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 is there.
+                let keep = unsafe { ranked_avx2(&d, list.len(), k) };
+                out.extend(
+                    (0..list.len())
+                        .filter(|i| keep & (1 << i) != 0)
+                        .map(|i| list[i]),
+                );
+                return;
+            }
             for (i, &t) in list.iter().enumerate() {
                 let di = d[i];
                 let rank: u32 = (0..RANKED)
@@ -320,6 +331,28 @@ impl Candidates {
     fn of(&self, p: &[f32; 3]) -> &[u32] {
         self.list(self.cell_of(p))
     }
+}
+
+/// Bit i set for each of the first `n` of `d` whose rank among all 8 (by value, then place) is
+/// below `k`: the counts of [`Candidates::k_nearest`]'s short-list loop, 8 comparisons at a
+/// time.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn ranked_avx2(d: &[f32; RANKED], n: usize, k: usize) -> u32 {
+    use std::arch::x86_64::*;
+    let all = _mm256_loadu_ps(d.as_ptr());
+    let mut keep = 0;
+    for (i, &di) in d.iter().enumerate().take(n) {
+        let x = _mm256_set1_ps(di);
+        let below = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(all, x)) as u32;
+        let tied = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(all, x)) as u32;
+        let rank = (below | (tied & ((1 << i) - 1))).count_ones();
+        keep |= u32::from((rank as usize) < k) << i;
+    }
+    keep
 }
 
 /// Per-thread buffers of [`associate`].
