@@ -362,11 +362,16 @@ impl Session {
         fr.unknown
             .extend((0..fr.pts.len()).filter(|&i| fr.assoc[i].assignment == Assignment::Unknown));
         let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
-        fr.features.clear();
-        for &i in &fr.unknown {
-            fr.features.extend(fr.pts[i].iter().map(|v| v * sb));
-            fr.features
-                .extend(fr.emb[i * f..(i + 1) * f].iter().map(|v| v * se));
+        // Every value is written below: the buffer is only sized.
+        fr.features.resize(fr.unknown.len() * (3 + f), 0.0);
+        for (dst, &i) in fr.features.chunks_exact_mut(3 + f).zip(&fr.unknown) {
+            let (xyz, phi) = dst.split_at_mut(3);
+            for (d, v) in xyz.iter_mut().zip(&fr.pts[i]) {
+                *d = v * sb;
+            }
+            for (d, v) in phi.iter_mut().zip(&fr.emb[i * f..(i + 1) * f]) {
+                *d = v * se;
+            }
         }
         // The thing instances need no clusters: they are put together on one thread while
         // DBSCAN runs (which leaves threads idle in its serial steps).
