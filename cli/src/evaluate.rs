@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use osis::dataset::Dataset;
 use osis::Model;
-use osis_eval::{evaluate, predict, Method};
+use osis_eval::{evaluate, predict, Method, Overrides};
 
 #[derive(clap::Args)]
 pub struct PredictArgs {
@@ -29,6 +29,12 @@ pub struct PredictArgs {
     /// Override the detection score threshold τ (methods that use the model).
     #[arg(long)]
     score_threshold: Option<f32>,
+    /// Override DBSCAN's radius over eq. (2) (methods that use the model).
+    #[arg(long)]
+    dbscan_eps: Option<f32>,
+    /// Override DBSCAN's minimum neighbourhood of a core point (methods that use the model).
+    #[arg(long)]
+    dbscan_min_points: Option<usize>,
 }
 
 #[derive(clap::Args)]
@@ -59,7 +65,12 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         Some(w) => Some(Arc::new(Model::load(w)?)),
         None => None,
     };
-    let r = predict(&ds, model, &method, args.score_threshold, &args.out)?;
+    let overrides = Overrides {
+        score_threshold: args.score_threshold,
+        dbscan_eps: args.dbscan_eps,
+        dbscan_min_points: args.dbscan_min_points,
+    };
+    let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(
         "{}: {} sweeps in {} sequences predicted in {:.1} s → {}",
         args.method,

@@ -8,6 +8,7 @@ pub mod tune;
 use std::path::Path;
 use std::sync::Arc;
 
+use osis::config::InferenceConfig;
 use osis::dataset::{Dataset, Group};
 use osis::io::{pack_label, write_labels};
 use osis::rng::SplitMix64;
@@ -204,14 +205,42 @@ pub struct PredictReport {
     pub seconds: f64,
 }
 
+/// Inference settings set over the model's own for a prediction run (methods that use the
+/// model); `None` keeps the model's.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Overrides {
+    /// One τ for every class (replaces the per-class ones).
+    pub score_threshold: Option<f32>,
+    /// DBSCAN's radius over eq. (2).
+    pub dbscan_eps: Option<f32>,
+    /// DBSCAN's minimum neighbourhood of a core point.
+    pub dbscan_min_points: Option<usize>,
+}
+
+impl Overrides {
+    /// `inf` with these settings over it.
+    pub fn apply(&self, mut inf: InferenceConfig) -> InferenceConfig {
+        if let Some(tau) = self.score_threshold {
+            inf.set_score_threshold(tau);
+        }
+        if let Some(eps) = self.dbscan_eps {
+            inf.dbscan_eps = eps;
+        }
+        if let Some(m) = self.dbscan_min_points {
+            inf.dbscan_min_points = m;
+        }
+        inf
+    }
+}
+
 /// Run `method` over every sequence of `ds` (sweeps in order, with their poses) and write
-/// `out/sequences/NN/predictions/NNNNNN.label`. `score_threshold` overrides the model's τ
-/// (methods that use the model).
+/// `out/sequences/NN/predictions/NNNNNN.label`, with `overrides` over the model's inference
+/// settings (methods that use the model).
 pub fn predict(
     ds: &Dataset,
     model: Option<Arc<Model>>,
     method: &Method,
-    score_threshold: Option<f32>,
+    overrides: &Overrides,
     out: &Path,
 ) -> Result<PredictReport> {
     let start = std::time::Instant::now();
@@ -233,10 +262,7 @@ pub fn predict(
         let mut session = match (&model, method) {
             (Some(m), _) if method.needs_model() => {
                 let mut s = Session::new(m.clone());
-                let mut inf = s.inference().clone();
-                if let Some(tau) = score_threshold {
-                    inf.set_score_threshold(tau);
-                }
+                let mut inf = overrides.apply(s.inference().clone());
                 match method {
                     Method::Osis { beta: Some(b) } => inf.beta = *b,
                     Method::BottomUp => inf.beta = 1.0,
@@ -429,6 +455,46 @@ mod tests {
             .into_iter()
             .find(|c| c.name == "vehicle")
             .unwrap()
+    }
+
+    #[test]
+    fn overrides_replace_only_what_they_set() {
+        let mut base = osis::ModelConfig::default_preset().inference;
+        base.class_score_thresholds = vec![0.9, 0.8, 0.2];
+        let kept = Overrides::default().apply(base.clone());
+        assert_eq!(
+            (
+                kept.dbscan_eps,
+                kept.dbscan_min_points,
+                &kept.class_score_thresholds
+            ),
+            (
+                base.dbscan_eps,
+                base.dbscan_min_points,
+                &base.class_score_thresholds
+            )
+        );
+        let o = Overrides {
+            score_threshold: Some(0.7),
+            dbscan_eps: Some(0.3),
+            dbscan_min_points: Some(9),
+        };
+        let inf = o.apply(base.clone());
+        assert_eq!(
+            (inf.score_threshold, inf.dbscan_eps, inf.dbscan_min_points),
+            (0.7, 0.3, 9)
+        );
+        // One τ for all replaces the per-class ones; the rest stays.
+        assert!(inf.class_score_thresholds.is_empty());
+        assert_eq!((inf.beta, inf.k_nearest), (base.beta, base.k_nearest));
+        // A bad value is refused when the session takes the settings, by name.
+        let bad = Overrides {
+            dbscan_eps: Some(-1.0),
+            ..Overrides::default()
+        }
+        .apply(base);
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("dbscan_eps"), "{e}");
     }
 
     #[test]

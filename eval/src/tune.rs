@@ -12,7 +12,7 @@ use osis::{Error, Model, Result};
 use serde::Serialize;
 
 use crate::metrics::Counts;
-use crate::{evaluate, predict, Method};
+use crate::{evaluate, predict, Method, Overrides};
 
 /// What [`tune_thresholds`] found.
 #[derive(Clone, Debug, Serialize)]
@@ -79,11 +79,15 @@ pub fn tune_thresholds(
         let mut pooled = vec![Counts::default(); things.len()];
         for (d, ds) in datasets.iter().enumerate() {
             let out = work.join(format!("tau{g}-split{d}"));
+            let overrides = Overrides {
+                score_threshold: Some(tau),
+                ..Overrides::default()
+            };
             predict(
                 ds,
                 Some(model.clone()),
                 &Method::Osis { beta: None },
-                Some(tau),
+                &overrides,
                 &out,
             )?;
             let summary = evaluate(ds, &out, min_points, range)?;
