@@ -362,8 +362,14 @@ impl Session {
         fr.unknown
             .extend((0..fr.pts.len()).filter(|&i| fr.assoc[i].assignment == Assignment::Unknown));
         let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
-        // Every value is written below: the buffer is only sized.
-        fr.features.resize(fr.unknown.len() * (3 + f), 0.0);
+        // Every value is written below: the buffer is only sized, with room to spare when it
+        // grows (sized exactly, it grew again in the next frame with a few more points).
+        let len = fr.unknown.len() * (3 + f);
+        if fr.features.capacity() < len {
+            fr.features.clear();
+            fr.features.reserve(len + len / 2);
+        }
+        fr.features.resize(len, 0.0);
         for (dst, &i) in fr.features.chunks_exact_mut(3 + f).zip(&fr.unknown) {
             let (xyz, phi) = dst.split_at_mut(3);
             for (d, v) in xyz.iter_mut().zip(&fr.pts[i]) {
