@@ -594,12 +594,12 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
             winograd::forward(packed, wino, call, out, &mut buf);
             SCRATCH.with(|s| *s.borrow_mut() = buf);
         }
-        None if Sampled::new(&packed.shape, call.h, call.w).is_some() => {
+        None if sampled_hw(&packed.shape, call.h, call.w).is_some() => {
             let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
             sampled_1x1(packed, call, out, &mut buf);
             SCRATCH.with(|s| *s.borrow_mut() = buf);
         }
-        None => direct(packed, call, out),
+        None => direct(packed, packed.shape, call, out),
     }
 }
 
@@ -607,121 +607,54 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
 /// [`sampled_1x1`].
 const SAMPLED_FLOATS: usize = 256 * 1024;
 
-/// The input of a 1×1 stride-2 layer for [`sampled_1x1`]: per input channel, the sampled
-/// pixels `x[ci][2y][2x]` in one plane of `plane` floats, rows one after the other without a
-/// gap, so that the plane is the output's own pixel order.
-#[derive(Clone, Copy)]
-struct Sampled {
-    ho: usize,
-    wo: usize,
-    plane: usize,
+/// The output size of a call that [`sampled_1x1`] runs: a 1×1 stride-2 layer whose output rows
+/// are not a whole number of NV-vector tiles (20 and 40 pixels in the `default` preset: the row
+/// tiles used 83 % of a row's lanes, or ended on a one-vector tile) and whose sampled input is
+/// small; None for the rest.
+fn sampled_hw(shape: &ConvShape, h: usize, w: usize) -> Option<(usize, usize)> {
+    let (ho, wo) = shape.out_hw(h, w).ok()?;
+    (shape.kernel == 1
+        && shape.stride == 2
+        && wo % (NV * LANES) != 0
+        && shape.cin * ho * wo <= SAMPLED_FLOATS)
+        .then_some((ho, wo))
 }
 
-impl Sampled {
-    /// The layout of a call that [`sampled_1x1`] runs: a 1×1 stride-2 layer whose output rows
-    /// are not a whole number of NV-vector tiles (20 and 40 pixels in the `default` preset: the
-    /// row tiles used 83 % of a row's lanes, or ended on a one-vector tile) and whose sampled
-    /// input is small; None for the rest.
-    fn new(shape: &ConvShape, h: usize, w: usize) -> Option<Self> {
-        let (ho, wo) = shape.out_hw(h, w).ok()?;
-        if shape.kernel != 1 || shape.stride != 2 || wo % (NV * LANES) == 0 {
-            return None;
-        }
-        // The last tile reads up to a whole vector.
-        let plane = plane_len((ho * wo).div_ceil(LANES) * LANES);
-        (shape.cin * plane <= SAMPLED_FLOATS).then_some(Self { ho, wo, plane })
-    }
-}
-
-/// A 1×1 stride-2 layer as one long row of sampled pixels per image: the tiles run across the
-/// ends of the output rows, so no lane is left unused but at the end of the image.
+/// A 1×1 stride-2 layer as a 1×1 stride-1 layer on its sampled pixels `x[ci][2y][2x]`, each
+/// image's channels laid out in `buf` as planes of ho·wo in the output's own pixel order: the
+/// direct kernel reads such planes in place as one long row per image, so its tiles run across
+/// the ends of the output rows and no lane is left unused but at the end of the image.
 fn sampled_1x1(packed: &PackedConv, call: Call, dst: SyncPtr, buf: &mut Vec<f32>) {
-    let Call {
-        x,
-        n,
-        h,
-        w,
-        residual,
-        relu,
-    } = call;
-    let shape = packed.shape;
-    let (cin, cout) = (shape.cin, shape.cout);
-    let g = Sampled::new(&shape, h, w).expect("the caller checked");
-    let pixels = g.ho * g.wo;
-    let image = cin * g.plane;
-    buf.resize(n * image + 16, 0.0);
-    // Planes start on cache lines.
-    let off = (64 - buf.as_ptr() as usize % 64) % 64 / std::mem::size_of::<f32>();
-    let input = &mut buf[off..off + n * image];
-    input
-        .par_chunks_mut(g.plane)
-        .zip(x.par_chunks(h * w))
+    let (h, w) = (call.h, call.w);
+    let (ho, wo) = sampled_hw(&packed.shape, h, w).expect("the caller checked");
+    let pixels = ho * wo;
+    buf.resize(call.n * packed.shape.cin * pixels, 0.0);
+    buf.par_chunks_mut(pixels)
+        .zip(call.x.par_chunks(h * w))
         .for_each(|(d, src)| {
-            for (y, out) in d[..pixels].chunks_exact_mut(g.wo).enumerate() {
+            for (y, out) in d.chunks_exact_mut(wo).enumerate() {
                 let row = &src[2 * y * w..][..w];
                 for (o, v) in out.iter_mut().zip(row.iter().step_by(2)) {
                     *o = *v;
                 }
             }
-            d[pixels..].fill(0.0);
         });
-    let input = &*input;
-    let prep = Prep {
-        wq: pixels,
-        plane: g.plane,
-        image,
-        row_step: 1,
-        direct: false,
+    let shape = ConvShape {
+        stride: 1,
+        ..packed.shape
     };
-    let vectors = pixels.div_ceil(LANES);
-    let tiles: Vec<(usize, TileFn, TileFn)> = (0..vectors)
-        .step_by(NV)
-        .map(|v0| {
-            let v = (vectors - v0).min(NV);
-            (v0, tile_fn(1, 1, v, NJ), tile_fn(1, 1, v, NJ_NARROW))
-        })
-        .collect();
-    // A few pieces of tiles per thread; in each, tiles outer and channel blocks inner, as on
-    // the row path for few output channels.
-    let threads = rayon::current_num_threads();
-    let chunk = tiles.len().div_ceil(4 * threads).max(1);
-    let pieces = tiles.len().div_ceil(chunk);
-    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
-    (0..n * pieces).into_par_iter().for_each(|t| {
-        let (img, c) = (t / pieces, t % pieces);
-        let mine = &tiles[c * chunk..((c + 1) * chunk).min(tiles.len())];
-        let src = input[img * image..].as_ptr();
-        for &(v0, wide, narrow) in mine {
-            let x0 = v0 * LANES;
-            for &(co, width) in &packed.blocks {
-                let at = (img * cout + co) * pixels + x0;
-                // SAFETY (all pointers): channels co.. of image img, pixels x0.., inside the
-                // output and the residual (of the output's shape); block co's packed weights.
-                let e = Epilogue {
-                    out: unsafe { dst.get().add(at) },
-                    residual: if res == 0 {
-                        std::ptr::null()
-                    } else {
-                        unsafe { (res as *const f32).add(at) }
-                    },
-                    bias: unsafe { packed.bias.as_ptr().add(co) },
-                    stride: pixels,
-                    channels: cout - co,
-                    pixels: (pixels - x0).min(NV * LANES),
-                    relu,
-                };
-                let wts = unsafe { packed.weights.as_ptr().add(co * cin) };
-                let tile = if width == NJ { wide } else { narrow };
-                // SAFETY: each plane holds 8·vectors floats, which covers every load of every
-                // tile; this task alone writes these pixels.
-                unsafe { tile(src.add(x0), prep, cin, wts, e) };
-            }
-        }
-    });
+    let call = Call {
+        x: buf,
+        h: 1,
+        w: pixels,
+        ..call
+    };
+    direct(packed, shape, call, dst);
 }
 
-/// [`forward`] on the direct kernel, for any supported shape.
-fn direct(packed: &PackedConv, call: Call, dst: SyncPtr) {
+/// [`forward`] on the direct kernel, for any supported shape: `packed`'s weights as a layer of
+/// `shape` (its own, or the stride-1 view of [`sampled_1x1`]).
+fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
     let Call {
         x,
         n,
@@ -730,7 +663,6 @@ fn direct(packed: &PackedConv, call: Call, dst: SyncPtr) {
         residual,
         relu,
     } = call;
-    let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
     // A 1×1 stride-1 layer read in place is one long row per image, so no vector is wasted on
     // the end of each row (a third of a 20 × 20 map's lanes were); tasks split that row.
@@ -1611,7 +1543,7 @@ mod tests {
                 residual: Some(&r),
                 relu: true,
             };
-            direct(&packed, call, out);
+            direct(&packed, packed.shape, call, out);
             // Both kernels write every output element.
             assert!(wino.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
             let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
