@@ -203,13 +203,11 @@ impl Dbscan {
                 Cells::Packed { keys, .. } => keys,
                 Cells::Wide(_) => Vec::new(),
             };
-            cells.clear();
-            for (pos, &(key, _)) in self.keys.iter().enumerate() {
-                if cells.last() != Some(&key) {
-                    cells.push(key);
-                    self.cell_start.push(pos as u32);
-                }
-            }
+            distinct(
+                self.keys.iter().map(|k| k.0),
+                &mut cells,
+                &mut self.cell_start,
+            );
             self.cells = Cells::Packed {
                 keys: cells,
                 shifts,
@@ -222,13 +220,11 @@ impl Dbscan {
                 Cells::Wide(cells) => cells,
                 Cells::Packed { .. } => Vec::new(),
             };
-            cells.clear();
-            for (pos, &(c, _)) in self.coords.iter().enumerate() {
-                if cells.last() != Some(&c) {
-                    cells.push(c);
-                    self.cell_start.push(pos as u32);
-                }
-            }
+            distinct(
+                self.coords.iter().map(|c| c.0),
+                &mut cells,
+                &mut self.cell_start,
+            );
             self.cells = Cells::Wide(cells);
         }
         self.cell_start.push(n as u32);
@@ -650,6 +646,22 @@ impl Default for Cells {
         Self::Packed {
             keys: Vec::new(),
             shifts: [0; 3],
+        }
+    }
+}
+
+/// The distinct keys of `sorted`, in order, into `cells`, and the position of each one's first
+/// occurrence onto `start`.
+fn distinct<K: Copy + PartialEq>(
+    sorted: impl Iterator<Item = K>,
+    cells: &mut Vec<K>,
+    start: &mut Vec<u32>,
+) {
+    cells.clear();
+    for (pos, key) in sorted.enumerate() {
+        if cells.last() != Some(&key) {
+            cells.push(key);
+            start.push(pos as u32);
         }
     }
 }
