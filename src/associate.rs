@@ -343,6 +343,8 @@ impl Candidates {
 #[target_feature(enable = "avx2")]
 unsafe fn ranked_avx2(d: &[f32; RANKED], n: usize, k: usize) -> u32 {
     use std::arch::x86_64::*;
+    // One 256-bit register holds the whole padded list.
+    const { assert!(RANKED == 8) };
     let all = _mm256_loadu_ps(d.as_ptr());
     let mut keep = 0;
     for (i, &di) in d.iter().enumerate().take(n) {
