@@ -8,7 +8,8 @@
 //! accumulators, one FMA per weight broadcast and input vector); rows are spread over the current
 //! rayon pool, and input channels go in passes where a row's input would not fit in L2. Bias
 //! (with batch-norm folded into it), a residual add and the ReLU are applied while the tile is
-//! still in registers' reach.
+//! still in registers' reach. A 1×1 layer is one long row per image where its planes allow
+//! (stride 1 read in place; stride 2 with short output rows first sampled into such planes).
 //!
 //! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
 //! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
