@@ -545,7 +545,13 @@ impl Dbscan {
             this.sorted_labels[pos].store(NOISE, Relaxed);
             if this.core[pos].load(Relaxed) {
                 let r = this.find(pos as u32) as usize;
-                first[r].fetch_min(this.index[pos], Relaxed);
+                // A look first: the minimum of a large component is soon lower than most
+                // indices, and skipping their writes keeps its cache line from bouncing
+                // between the threads.
+                let i = this.index[pos];
+                if first[r].load(Relaxed) > i {
+                    first[r].fetch_min(i, Relaxed);
+                }
             }
         });
         roots.clear();
