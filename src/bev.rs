@@ -8,6 +8,10 @@ use rayon::prelude::*;
 
 use crate::config::ModelConfig;
 use crate::interp::grid_coord;
+#[cfg(target_arch = "x86_64")]
+use crate::interp::grid_coord8;
+#[cfg(target_arch = "x86_64")]
+use crate::lanes::xyz8;
 use crate::sweep::Pose;
 
 /// Number of floats of the BEV input of `cfg`.
@@ -81,10 +85,7 @@ unsafe fn splat_band_avx2(
     let set = |x: f32| _mm256_set1_ps(x);
     // `grid_coord` and `inside_weights` in 8 lanes: the corner indices (clamped) and weights.
     let axis = |p: __m256, origin: f32, cell: f32, n: usize| {
-        let u = _mm256_sub_ps(
-            _mm256_mul_ps(_mm256_sub_ps(p, set(origin)), set(1.0 / cell)),
-            set(0.5),
-        );
+        let u = grid_coord8(p, origin, cell);
         // u + 1 > 0 inside the region, so truncation is the floor.
         let i0 = _mm256_sub_epi32(
             _mm256_cvttps_epi32(_mm256_add_ps(u, set(1.0))),
@@ -119,15 +120,7 @@ unsafe fn splat_band_avx2(
     };
     let (hh, ww) = (_mm256_set1_epi32(h as i32), _mm256_set1_epi32(w as i32));
     for block in points.chunks_exact(8) {
-        let (mut qx, mut qy, mut qz) = ([0f32; 8], [0f32; 8], [0f32; 8]);
-        for (k, q) in block.iter().enumerate() {
-            (qx[k], qy[k], qz[k]) = (q[0], q[1], q[2]);
-        }
-        let (qx, qy, qz) = (
-            _mm256_loadu_ps(qx.as_ptr()),
-            _mm256_loadu_ps(qy.as_ptr()),
-            _mm256_loadu_ps(qz.as_ptr()),
-        );
+        let [qx, qy, qz] = xyz8(block.try_into().expect("a block of 8"));
         let (px, py, pz) = match to_newest {
             Some(m) => (
                 transform(&m[0], qx, qy, qz),

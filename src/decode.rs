@@ -5,7 +5,11 @@
 use rayon::prelude::*;
 
 use crate::config::{ModelConfig, DET_OUTPUTS};
+#[cfg(target_arch = "x86_64")]
+use crate::interp::grid_coord8;
 use crate::interp::{axis_weights_clamped, grid_coord};
+#[cfg(target_arch = "x86_64")]
+use crate::lanes::xyz8;
 
 /// log-size outputs are clamped to this range before `exp` (boxes of 7 mm to 148 m).
 const LOG_SIZE_RANGE: (f32, f32) = (-5.0, 5.0);
@@ -310,10 +314,7 @@ unsafe fn embed_avx2(cfg: &ModelConfig, point_hwc: &[f32], pts: &[[f32; 3]], dst
     let set = |x: f32| _mm256_set1_ps(x);
     // `axis_weights_clamped(grid_coord(p, origin, cell), n)` in 8 lanes.
     let axis = |p: __m256, origin: f32, cell: f32, n: usize| {
-        let u = _mm256_sub_ps(
-            _mm256_mul_ps(_mm256_sub_ps(p, set(origin)), set(1.0 / cell)),
-            set(0.5),
-        );
+        let u = grid_coord8(p, origin, cell);
         // f32::clamp: below the low end, the low end; above the high end, the high end.
         let (lo, hi) = (set(0.0), set((n - 1) as f32));
         let u = _mm256_blendv_ps(u, lo, _mm256_cmp_ps::<_CMP_LT_OQ>(u, lo));
@@ -333,13 +334,10 @@ unsafe fn embed_avx2(cfg: &ModelConfig, point_hwc: &[f32], pts: &[[f32; 3]], dst
     );
     let map = point_hwc.as_ptr();
     for (block, out) in pts.chunks_exact(8).zip(dst.chunks_exact_mut(8 * f)) {
-        let (mut qx, mut qy, mut qz) = ([0f32; 8], [0f32; 8], [0f32; 8]);
-        for (k, q) in block.iter().enumerate() {
-            (qx[k], qy[k], qz[k]) = (q[0], q[1], q[2]);
-        }
-        let (xi, xw) = axis(_mm256_loadu_ps(qx.as_ptr()), cfg.roi.x[0], cell, w);
-        let (yi, yw) = axis(_mm256_loadu_ps(qy.as_ptr()), cfg.roi.y[0], cell, h);
-        let (zi, zw) = axis(_mm256_loadu_ps(qz.as_ptr()), cfg.roi.z[0], z_step, z);
+        let [qx, qy, qz] = xyz8(block.try_into().expect("a block of 8"));
+        let (xi, xw) = axis(qx, cfg.roi.x[0], cell, w);
+        let (yi, yw) = axis(qy, cfg.roi.y[0], cell, h);
+        let (zi, zw) = axis(qz, cfg.roi.z[0], z_step, z);
         // Corner (y, x, z), the scalar loop's order: offset (yi·w + xi)·c + zi·f, weight
         // (wy·wx)·wz.
         let mut offset = [[0i32; 8]; 8];

@@ -48,6 +48,26 @@ pub fn grid_coord(x: f32, origin: f32, cell: f32) -> f32 {
     (x - origin) * (1.0 / cell) - 0.5
 }
 
+/// [`grid_coord`] in 8 lanes (the same operations, so the same floats), for the AVX2 paths.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) unsafe fn grid_coord8(
+    x: std::arch::x86_64::__m256,
+    origin: f32,
+    cell: f32,
+) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let d = _mm256_sub_ps(x, _mm256_set1_ps(origin));
+    _mm256_sub_ps(
+        _mm256_mul_ps(d, _mm256_set1_ps(1.0 / cell)),
+        _mm256_set1_ps(0.5),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -33,6 +33,23 @@ pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     sum
 }
 
+/// The x, y and z of 8 points, each in one register (for the AVX2 paths).
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) unsafe fn xyz8(points: &[[f32; 3]; 8]) -> [std::arch::x86_64::__m256; 3] {
+    let mut axes = [[0f32; 8]; 3];
+    for (k, q) in points.iter().enumerate() {
+        for (axis, &v) in axes.iter_mut().zip(q) {
+            axis[k] = v;
+        }
+    }
+    axes.map(|a| std::arch::x86_64::_mm256_loadu_ps(a.as_ptr()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
