@@ -841,21 +841,26 @@ static NO_BIAS: [f32; NJ] = [0.0; NJ];
 fn im2col(shape: &ConvShape, x: &[f32], h: usize, w: usize, ho: usize, wo: usize, col: &mut [f32]) {
     let (k, s, p) = (shape.kernel, shape.stride, shape.pad);
     let pixels = ho * wo;
-    col.par_chunks_mut(pixels)
-        .enumerate()
-        .for_each(|(row, dst)| {
-            let (ci, ky, kx) = (row / (k * k), row / k % k, row % k);
-            let plane = &x[ci * h * w..(ci + 1) * h * w];
-            for y in 0..ho {
-                let d = &mut dst[y * wo..(y + 1) * wo];
-                match (y * s + ky).checked_sub(p).filter(|&iy| iy < h) {
-                    None => d.fill(0.0),
-                    Some(iy) => {
-                        for (xx, e) in d.iter_mut().enumerate() {
-                            *e = match (xx * s + kx).checked_sub(p).filter(|&ix| ix < w) {
-                                Some(ix) => plane[iy * w + ix],
-                                None => 0.0,
-                            };
+    // One task per input channel (its k² rows of col).
+    col.par_chunks_mut(k * k * pixels)
+        .zip(x.par_chunks(h * w))
+        .for_each(|(dst, plane)| {
+            for (t, dst) in dst.chunks_exact_mut(pixels).enumerate() {
+                let (ky, kx) = (t / k, t % k);
+                // Output columns whose input column x·s + kx − p lies in 0..w.
+                let x0 = p.saturating_sub(kx).div_ceil(s).min(wo);
+                let x1 = (w + p).saturating_sub(kx).div_ceil(s).clamp(x0, wo);
+                for (y, d) in dst.chunks_exact_mut(wo).enumerate() {
+                    let Some(iy) = (y * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
+                        d.fill(0.0);
+                        continue;
+                    };
+                    d[..x0].fill(0.0);
+                    d[x1..].fill(0.0);
+                    if x0 < x1 {
+                        let src = &plane[iy * w + x0 * s + kx - p..];
+                        for (e, v) in d[x0..x1].iter_mut().zip(src.iter().step_by(s)) {
+                            *e = *v;
                         }
                     }
                 }
@@ -1444,6 +1449,45 @@ mod tests {
         // wide): 20 × 20 out with 2 images, and 9 × 6 (above).
         (2, 16, 10, 40, 40, 1, 2),
     ];
+
+    #[test]
+    fn im2col_matches_its_definition() {
+        // Every supported kernel, stride and padding, on maps from one pixel up, odd and even.
+        for (k, pads) in [(1, 0..1), (3, 0..3)] {
+            for pad in pads {
+                for stride in 1..=2 {
+                    for (h, w) in [(1, 1), (1, 4), (2, 3), (5, 4), (6, 7)] {
+                        let shape = ConvShape {
+                            cin: 2,
+                            cout: 1,
+                            kernel: k,
+                            stride,
+                            pad,
+                        };
+                        let Ok((ho, wo)) = shape.out_hw(h, w) else {
+                            continue;
+                        };
+                        let x: Vec<f32> = (0..2 * h * w).map(|i| i as f32 + 1.0).collect();
+                        let mut col = vec![f32::NAN; 2 * k * k * ho * wo];
+                        im2col(&shape, &x, h, w, ho, wo, &mut col);
+                        for (r, row) in col.chunks(ho * wo).enumerate() {
+                            let (ci, ky, kx) = (r / (k * k), r / k % k, r % k);
+                            for (at, &got) in row.iter().enumerate() {
+                                let (iy, ix) = (at / wo * stride + ky, at % wo * stride + kx);
+                                let want = match (iy.checked_sub(pad), ix.checked_sub(pad)) {
+                                    (Some(iy), Some(ix)) if iy < h && ix < w => {
+                                        x[(ci * h + iy) * w + ix]
+                                    }
+                                    _ => 0.0,
+                                };
+                                assert_eq!(got, want, "{shape:?} on {h}×{w}: row {r}, pixel {at}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn channel_blocks_cover_every_channel_once() {
