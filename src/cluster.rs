@@ -31,6 +31,8 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::interp::floor;
 use crate::lanes::sq_dist;
+#[cfg(target_arch = "x86_64")]
+use crate::lanes::tree_sums8;
 
 /// Largest feature dimension [`dbscan`] accepts (3 + an embedding of up to 29).
 pub const MAX_DIM: usize = 32;
@@ -615,24 +617,14 @@ unsafe fn within_16x8(p: &[f32], q: &[f32], eps2: f32) -> u32 {
         _mm256_loadu_ps(p.as_ptr().add(8)),
     );
     // Per point, lane k: (p_k − q_k)² + (p_{k+8} − q_{k+8})², as sq_dist's accumulator.
-    let acc = |j: usize| {
+    let mut acc = [_mm256_setzero_ps(); 8];
+    for (j, a) in acc.iter_mut().enumerate() {
         let r = q.as_ptr().add(16 * j);
         let d0 = _mm256_sub_ps(p0, _mm256_loadu_ps(r));
         let d1 = _mm256_sub_ps(p1, _mm256_loadu_ps(r.add(8)));
-        _mm256_add_ps(_mm256_mul_ps(d0, d0), _mm256_mul_ps(d1, d1))
-    };
-    // sq_dist's tree: b = (a0 + a4, a1 + a5, a2 + a6, a3 + a7), then (b0 + b1) + (b2 + b3).
-    // Points j and j + 1 side by side: their halves added gives both b's; two horizontal adds
-    // finish four points per 128-bit lane.
-    let pair = |j: usize| {
-        let (a, b) = (acc(j), acc(j + 1));
-        let lo = _mm256_permute2f128_ps::<0x20>(a, b);
-        let hi = _mm256_permute2f128_ps::<0x31>(a, b);
-        _mm256_add_ps(lo, hi)
-    };
-    let (b01, b23, b45, b67) = (pair(0), pair(2), pair(4), pair(6));
-    let d = _mm256_hadd_ps(_mm256_hadd_ps(b01, b23), _mm256_hadd_ps(b45, b67));
-    // Lanes hold points 0, 2, 4, 6, 1, 3, 5, 7: only the count matters.
+        *a = _mm256_add_ps(_mm256_mul_ps(d0, d0), _mm256_mul_ps(d1, d1));
+    }
+    let d = tree_sums8(&acc);
     let within = _mm256_cmp_ps::<_CMP_LE_OQ>(d, _mm256_set1_ps(eps2));
     (_mm256_movemask_ps(within) as u32).count_ones()
 }

@@ -50,9 +50,75 @@ pub(crate) unsafe fn xyz8(points: &[[f32; 3]; 8]) -> [std::arch::x86_64::__m256;
     axes.map(|a| std::arch::x86_64::_mm256_loadu_ps(a.as_ptr()))
 }
 
+/// [`sq_dist`]'s tree over each of 8 accumulators at once: lane j of the result is
+/// ((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7)) of `acc[j]`, the same float as
+/// [`sq_dist`] gives from that accumulator.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) unsafe fn tree_sums8(acc: &[std::arch::x86_64::__m256; 8]) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    // Accumulators j and j + 4 side by side: adding their halves gives both (a0 + a4, …,
+    // a3 + a7), j's in the low 128 bits and j + 4's in the high; two horizontal adds finish
+    // four sums per 128-bit lane, in order.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn halves(a: __m256, b: __m256) -> __m256 {
+        _mm256_add_ps(
+            _mm256_permute2f128_ps::<0x20>(a, b),
+            _mm256_permute2f128_ps::<0x31>(a, b),
+        )
+    }
+    let (b04, b15) = (halves(acc[0], acc[4]), halves(acc[1], acc[5]));
+    let (b26, b37) = (halves(acc[2], acc[6]), halves(acc[3], acc[7]));
+    _mm256_hadd_ps(_mm256_hadd_ps(b04, b15), _mm256_hadd_ps(b26, b37))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn tree_sums8_is_sq_dist_to_the_last_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        // Lengths 8 and 16, values over several orders of magnitude, where a different order
+        // of adds changes the last bits.
+        for dim in [8, 16] {
+            let v = |i: usize, s: f32| (i as f32 * s).sin() * 10f32.powi((i % 7) as i32 - 3);
+            let a: Vec<f32> = (0..8 * dim).map(|i| v(i, 0.37)).collect();
+            let b: Vec<f32> = (0..8 * dim).map(|i| v(i, 0.91)).collect();
+            let want: Vec<f32> = (0..8)
+                .map(|j| sq_dist(&a[j * dim..][..dim], &b[j * dim..][..dim]))
+                .collect();
+            let mut got = [0f32; 8];
+            // SAFETY: AVX2 is there.
+            unsafe {
+                use std::arch::x86_64::*;
+                let acc: [__m256; 8] = std::array::from_fn(|j| {
+                    let mut acc = _mm256_setzero_ps();
+                    for blk in 0..dim / 8 {
+                        let at = j * dim + blk * 8;
+                        let d = _mm256_sub_ps(
+                            _mm256_loadu_ps(a[at..].as_ptr()),
+                            _mm256_loadu_ps(b[at..].as_ptr()),
+                        );
+                        acc = _mm256_add_ps(acc, _mm256_mul_ps(d, d));
+                    }
+                    acc
+                });
+                _mm256_storeu_ps(got.as_mut_ptr(), tree_sums8(&acc));
+            }
+            for j in 0..8 {
+                assert_eq!(got[j].to_bits(), want[j].to_bits(), "dim {dim}, sum {j}");
+            }
+        }
+    }
 
     #[test]
     fn sq_dist_is_the_plain_sum_at_every_length() {
