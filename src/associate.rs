@@ -9,6 +9,8 @@ use rayon::prelude::*;
 
 use crate::decode::Prototype;
 use crate::lanes::sq_dist;
+#[cfg(target_arch = "x86_64")]
+use crate::lanes::tree_sums8;
 
 /// Where a point went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -364,6 +366,10 @@ struct Work {
     near: Vec<(f32, u32)>,
     /// The k nearest, in ascending anchor order.
     chosen: Vec<u32>,
+    /// A chunk's thing competitors, competitor-major like `rows`: row r holds every point's
+    /// r-th nearest anchor (in ascending anchor order), or the index past the last anchor
+    /// where a point has fewer.
+    sets: Vec<u32>,
     /// A chunk's scores, competitor-major: row r holds competitor r's score of every point
     /// of the chunk (−∞ where a point has fewer competitors), so that the softmax runs across
     /// points, [`LANES`] at a time.
@@ -408,6 +414,120 @@ fn exp_lanes(x: &[f32; LANES]) -> [f32; LANES] {
     out
 }
 
+/// Every prototype's scorer and mean, for [`associate`]'s chunks.
+struct Scorers<'a> {
+    dim: usize,
+    /// Per thing anchor, then one that never wins.
+    thing_mu: &'a [f32],
+    things: &'a [Scorer],
+    stuff_mu: &'a [f32],
+    stuff: &'a [Scorer],
+    unknown: f32,
+}
+
+impl Scorers<'_> {
+    /// Competitor r of point i of a chunk whose thing competitors are `sets` (competitor-major,
+    /// [`CHUNK`]-long rows): its r-th thing below `sets`' rows, a stuff class from there.
+    #[inline]
+    fn competitor(&self, r: usize, sets: &[u32], i: usize) -> (Scorer, &[f32]) {
+        let dim = self.dim;
+        match r.checked_sub(sets.len() / CHUNK) {
+            None => {
+                let t = sets[r * CHUNK + i] as usize;
+                (self.things[t], &self.thing_mu[t * dim..(t + 1) * dim])
+            }
+            Some(s) => (self.stuff[s], &self.stuff_mu[s * dim..(s + 1) * dim]),
+        }
+    }
+}
+
+/// Scores of point i of a chunk (its embedding `phi`) against each of its competitors into
+/// `rows` (competitor-major, [`CHUNK`]-long rows), and the competitor its argmax chose (−1: U;
+/// the first best wins).
+fn scores_point(sc: &Scorers, phi: &[f32], sets: &[u32], rows: &mut [f32], i: usize) -> i32 {
+    let mut best = (-1, sc.unknown);
+    for r in 0..rows.len() / CHUNK {
+        let (scorer, mu) = sc.competitor(r, sets, i);
+        let v = scorer.score(phi, mu);
+        rows[r * CHUNK + i] = v;
+        if v > best.1 {
+            best = (r as i32, v);
+        }
+    }
+    best.0
+}
+
+/// The assignment of point i's winning competitor r (−1: U), its thing competitors in `sets`.
+#[inline]
+fn winner(r: i32, sets: &[u32], i: usize) -> Assignment {
+    match usize::try_from(r) {
+        Err(_) => Assignment::Unknown,
+        Ok(r) if r < sets.len() / CHUNK => Assignment::Thing(sets[r * CHUNK + i]),
+        Ok(r) => Assignment::Stuff((r - sets.len() / CHUNK) as u32),
+    }
+}
+
+/// Scores of points `i..i + 8` of a chunk (their embeddings `emb`, `dim` a multiple of 8)
+/// against each of their competitors into `rows`, and the competitor each one's argmax chose
+/// (−1: U): the same floats as [`Scorer::score`] and the same first-best rule, 8 points in one
+/// register ([`tree_sums8`] is [`sq_dist`]'s tree).
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn scores_avx2(
+    sc: &Scorers,
+    emb: &[f32],
+    sets: &[u32],
+    rows: &mut [f32],
+    i: usize,
+) -> [i32; 8] {
+    use std::arch::x86_64::*;
+    let dim = sc.dim;
+    assert!(emb.len() == 8 * dim && dim % 8 == 0);
+    assert!(i + 8 <= CHUNK && sets.len() % CHUNK == 0);
+    let sign = _mm256_set1_ps(-0.0);
+    let mut best = _mm256_set1_ps(sc.unknown);
+    let mut won = _mm256_set1_epi32(-1);
+    for r in 0..rows.len() / CHUNK {
+        let (mut hiv, mut off) = ([0f32; 8], [0f32; 8]);
+        let mut mu = [std::ptr::null::<f32>(); 8];
+        for j in 0..8 {
+            let (scorer, m) = sc.competitor(r, sets, i + j);
+            (hiv[j], off[j], mu[j]) = (scorer.half_inv_var, scorer.offset, m.as_ptr());
+        }
+        let mut acc = [_mm256_setzero_ps(); 8];
+        for (j, a) in acc.iter_mut().enumerate() {
+            let p = emb.as_ptr().add(j * dim);
+            for b in (0..dim).step_by(8) {
+                let d = _mm256_sub_ps(_mm256_loadu_ps(p.add(b)), _mm256_loadu_ps(mu[j].add(b)));
+                *a = _mm256_add_ps(*a, _mm256_mul_ps(d, d));
+            }
+        }
+        // −‖φ − μ‖² · 1/(2σ²) + offset, as Scorer::score.
+        let v = _mm256_add_ps(
+            _mm256_mul_ps(
+                _mm256_xor_ps(tree_sums8(&acc), sign),
+                _mm256_loadu_ps(hiv.as_ptr()),
+            ),
+            _mm256_loadu_ps(off.as_ptr()),
+        );
+        _mm256_storeu_ps(rows[r * CHUNK + i..][..8].as_mut_ptr(), v);
+        // Strictly better only (a NaN never is): the first best wins, as point by point.
+        let better = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
+        best = _mm256_blendv_ps(best, v, better);
+        won = _mm256_blendv_epi8(
+            won,
+            _mm256_set1_epi32(r as i32),
+            _mm256_castps_si256(better),
+        );
+    }
+    let mut out = [0i32; 8];
+    _mm256_storeu_si256(out.as_mut_ptr().cast(), won);
+    out
+}
+
 /// Associate every point (with embedding `embeddings[i*F..(i+1)*F]`) to a prototype or U,
 /// into `out` (one per point). A point competes against its k nearest thing anchors (ties to
 /// the lower index), every stuff prototype and U.
@@ -429,19 +549,36 @@ pub fn associate(
     // With no more prototypes than k, every point sees all of them: no search needed.
     let candidates =
         (n_things > k && !points.is_empty()).then(|| Candidates::new(points, things.centers, k));
-    let thing_scorers: Vec<Scorer> = things
+    // The scorers and means side by side, so that scoring a point reads one array; the things'
+    // end with one that never wins (score −∞, or NaN for a non-finite embedding), for the
+    // competitors a point does not have.
+    let mut thing_scorers: Vec<Scorer> = things
         .prototypes
         .iter()
         .map(|p| Scorer::new(p, dim))
         .collect();
+    thing_scorers.push(Scorer {
+        half_inv_var: 0.0,
+        offset: f32::NEG_INFINITY,
+    });
     let stuff_scorers: Vec<Scorer> = stuff.iter().map(|p| Scorer::new(p, dim)).collect();
     let all: Vec<u32> = (0..n_things as u32).collect();
-    // The means side by side, so that scoring a point reads one array.
     let pack = |ps: &[Prototype]| -> Vec<f32> { ps.iter().flat_map(|p| p.mu.clone()).collect() };
-    let (thing_mu, stuff_mu) = (pack(things.prototypes), pack(stuff));
+    let (mut thing_mu, stuff_mu) = (pack(things.prototypes), pack(stuff));
+    thing_mu.resize(thing_mu.len() + dim, 0.0);
+    let scorers = Scorers {
+        dim,
+        thing_mu: &thing_mu,
+        things: &thing_scorers,
+        stuff_mu: &stuff_mu,
+        stuff: &stuff_scorers,
+        unknown: unknown_score,
+    };
     // Competitors: at most k things, then every stuff class (U is the same for all points).
     let first_stuff = k.min(n_things);
     let n_rows = first_stuff + stuff.len();
+    #[cfg(target_arch = "x86_64")]
+    let eight = dim % 8 == 0 && std::arch::is_x86_feature_detected!("avx2");
     // Every field of every point is written below, so a buffer kept from the last frame is
     // not filled first.
     out.resize(
@@ -455,41 +592,46 @@ pub fn associate(
         .zip(points.par_chunks(CHUNK))
         .zip(embeddings.par_chunks(CHUNK * dim))
         .for_each_init(Work::default, |work, ((out, pts), emb)| {
-            work.rows.clear();
-            work.rows.resize(n_rows * CHUNK, f32::NEG_INFINITY);
-            let rows = &mut work.rows;
-            // Scores and the argmax, point by point.
-            for (i, ((o, p), phi)) in out
-                .iter_mut()
-                .zip(pts)
-                .zip(emb.chunks_exact(dim))
-                .enumerate()
-            {
+            let Work {
+                near,
+                chosen: buf,
+                sets,
+                rows,
+            } = work;
+            rows.clear();
+            rows.resize(n_rows * CHUNK, f32::NEG_INFINITY);
+            sets.clear();
+            sets.resize(first_stuff * CHUNK, n_things as u32);
+            // Each point's k nearest anchors.
+            for (i, p) in pts.iter().enumerate() {
                 let chosen: &[u32] = match &candidates {
-                    Some(c) => c.nearest(p, things.centers, k, &mut work.near, &mut work.chosen),
+                    Some(c) => c.nearest(p, things.centers, k, near, buf),
                     None => &all,
                 };
-                let mut best = (Assignment::Unknown, unknown_score);
                 for (r, &t) in chosen.iter().enumerate() {
-                    let t = t as usize;
-                    let v = thing_scorers[t].score(phi, &thing_mu[t * dim..(t + 1) * dim]);
-                    rows[r * CHUNK + i] = v;
-                    if v > best.1 {
-                        best = (Assignment::Thing(t as u32), v);
+                    sets[r * CHUNK + i] = t;
+                }
+            }
+            // Scores and the argmax: 8 points at a time where the CPU has AVX2, point by
+            // point for the rest, with the same floats.
+            #[allow(unused_mut)]
+            let mut done = 0;
+            #[cfg(target_arch = "x86_64")]
+            if eight {
+                done = pts.len() / 8 * 8;
+                for i in (0..done).step_by(8) {
+                    // SAFETY: AVX2 is there; points i..i + 8 are in the chunk.
+                    let won = unsafe {
+                        scores_avx2(&scorers, &emb[i * dim..(i + 8) * dim], sets, rows, i)
+                    };
+                    for (j, &r) in won.iter().enumerate() {
+                        out[i + j].assignment = winner(r, sets, i + j);
                     }
                 }
-                for (s, (sc, mu)) in stuff_scorers
-                    .iter()
-                    .zip(stuff_mu.chunks_exact(dim))
-                    .enumerate()
-                {
-                    let v = sc.score(phi, mu);
-                    rows[(first_stuff + s) * CHUNK + i] = v;
-                    if v > best.1 {
-                        best = (Assignment::Stuff(s as u32), v);
-                    }
-                }
-                o.assignment = best.0;
+            }
+            for i in done..pts.len() {
+                let r = scores_point(&scorers, &emb[i * dim..(i + 1) * dim], sets, rows, i);
+                out[i].assignment = winner(r, sets, i);
             }
             // The softmax probability of U, across points, for the unknown ones only: a block
             // of lanes without any is passed over.
@@ -530,6 +672,87 @@ pub fn associate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn eight_points_in_a_register_score_as_one_by_one_to_the_last_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut rng = crate::rng::SplitMix64::new(8);
+        let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+        for dim in [8, 16] {
+            let n_things = 6;
+            let mu: Vec<f32> = (0..(n_things + 2) * dim).map(|_| v(-2.0, 2.0)).collect();
+            let scorer = |v: &mut dyn FnMut(f64, f64) -> f32| Scorer {
+                half_inv_var: v(0.05, 3.0),
+                offset: v(-8.0, 8.0),
+            };
+            let mut things: Vec<Scorer> = (0..n_things).map(|_| scorer(&mut v)).collect();
+            things.push(Scorer {
+                half_inv_var: 0.0,
+                offset: f32::NEG_INFINITY,
+            });
+            // Two stuff classes alike: their ties go to the first.
+            let stuff = vec![scorer(&mut v); 2];
+            let (thing_mu, stuff_mu) = mu.split_at((n_things + 1) * dim);
+            let stuff_mu = [&stuff_mu[..dim], &stuff_mu[..dim]].concat();
+            let sc = Scorers {
+                dim,
+                thing_mu,
+                things: &things,
+                stuff_mu: &stuff_mu,
+                stuff: &stuff,
+                unknown: -20.0,
+            };
+            // 3 thing competitors per point, some the one past the last anchor; embeddings
+            // over a wide range (and one NaN), so that a different order of adds would show.
+            let (first_stuff, n_rows) = (3, 5);
+            let sets: Vec<u32> = (0..first_stuff * CHUNK)
+                .map(|_| (v(0.0, n_things as f64 + 0.99) as u32).min(n_things as u32))
+                .collect();
+            let mut emb: Vec<f32> = (0..64 * dim)
+                .map(|i| v(-2.0, 2.0) * 10f32.powi((i % 3) as i32 - 2))
+                .collect();
+            emb[17 * dim + 3] = f32::NAN;
+            let (mut rows_v, mut rows_s) = (vec![0f32; n_rows * CHUNK], vec![1f32; n_rows * CHUNK]);
+            let mut winners = std::collections::HashSet::new();
+            for i in (0..64).step_by(8) {
+                // SAFETY: AVX2 is there.
+                let won = unsafe {
+                    scores_avx2(&sc, &emb[i * dim..(i + 8) * dim], &sets, &mut rows_v, i)
+                };
+                for (j, &r) in won.iter().enumerate() {
+                    let phi = &emb[(i + j) * dim..(i + j + 1) * dim];
+                    assert_eq!(
+                        r,
+                        scores_point(&sc, phi, &sets, &mut rows_s, i + j),
+                        "dim {dim}, point {}",
+                        i + j
+                    );
+                    winners.insert(r);
+                }
+            }
+            for (a, b) in rows_v.iter().zip(&rows_s).filter(|(_, b)| **b != 1.0) {
+                assert_eq!(a.to_bits(), b.to_bits(), "dim {dim}");
+            }
+            // Each kind of winner occurs: a thing, a stuff class and U.
+            assert!(
+                !winners.contains(&4),
+                "dim {dim}: a tie went to the second stuff class"
+            );
+            for kind in [
+                0..first_stuff as i32,
+                first_stuff as i32..n_rows as i32,
+                -1..0,
+            ] {
+                assert!(
+                    winners.iter().any(|r| kind.contains(r)),
+                    "dim {dim}: winners {winners:?}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn matches_a_point_by_point_reference_on_every_path() {
