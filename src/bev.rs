@@ -119,15 +119,20 @@ unsafe fn splat_band_avx2(
         )
     };
     let (hh, ww) = (_mm256_set1_epi32(h as i32), _mm256_set1_epi32(w as i32));
+    // The scalar loop's early band test: a point reaches rows ⌊u⌋ and ⌊u⌋ + 1 only.
+    let band = [rows.start as f32 - 1.0, rows.end as f32];
     for block in points.chunks_exact(8) {
         let [qx, qy, qz] = xyz8(block.try_into().expect("a block of 8"));
-        let (px, py, pz) = match to_newest {
-            Some(m) => (
-                transform(&m[0], qx, qy, qz),
-                transform(&m[1], qx, qy, qz),
-                transform(&m[2], qx, qy, qz),
-            ),
-            None => (qx, qy, qz),
+        let py = to_newest.map_or(qy, |m| transform(&m[1], qx, qy, qz));
+        // A block with no point near this task's band (half the blocks of a sweep shared by
+        // two tasks, the points coming in scan order) is passed over before the rest of its
+        // transform; the exact test per corner row follows.
+        if !all_rows && _mm256_movemask_ps(in_range(grid_coord8(py, roi.y[0], v), band)) == 0 {
+            continue;
+        }
+        let (px, pz) = match to_newest {
+            Some(m) => (transform(&m[0], qx, qy, qz), transform(&m[2], qx, qy, qz)),
+            None => (qx, qz),
         };
         let inside = _mm256_and_ps(
             _mm256_and_ps(in_range(px, roi.x), in_range(py, roi.y)),
