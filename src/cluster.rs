@@ -60,11 +60,32 @@ fn box_gap2(a: (&[f32], &[f32]), b: (&[f32], &[f32])) -> f32 {
             .zip(b.1.chunks_exact(8))
     {
         for k in 0..8 {
-            let g = (blo[k] - ahi[k]).max(alo[k] - bhi[k]).max(0.0);
+            let g = max(max(blo[k] - ahi[k], alo[k] - bhi[k]), 0.0);
             acc[k] += g * g;
         }
     }
     acc.iter().sum()
+}
+
+/// The larger of two finite floats, as one vector instruction (`f32::max` also orders NaN,
+/// which costs a compare and a blend a lane); the features are checked finite.
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// The smaller of two finite floats, as [`max`].
+#[inline(always)]
+fn min(a: f32, b: f32) -> f32 {
+    if a < b {
+        a
+    } else {
+        b
+    }
 }
 
 /// DBSCAN of `features` (`n × dim`, row-major). Returns one label per point: 0, 1, … or −1.
@@ -394,8 +415,8 @@ impl Dbscan {
                     for &i in pending.iter() {
                         let p = self.point(dim, i);
                         for k in 0..stride {
-                            lo[k] = lo[k].min(p[k]);
-                            hi[k] = hi[k].max(p[k]);
+                            lo[k] = min(lo[k], p[k]);
+                            hi[k] = max(hi[k], p[k]);
                         }
                     }
                     // The cell's components by search: every core reached leaves `pending`,
