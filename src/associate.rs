@@ -87,6 +87,9 @@ struct Candidates {
     /// [`NO_SET`].
     quarters: Vec<[u32; 4]>,
     quarter_sets: Vec<u32>,
+    /// Per cell with at most [`RANKED`] candidates: their centres' x and y side by side,
+    /// padded with +∞ (at an infinite distance).
+    short: Vec<[[f32; RANKED]; 2]>,
     k: usize,
 }
 
@@ -211,6 +214,16 @@ impl Candidates {
             }));
         }
         start.push(items.len() as u32);
+        let short = lists
+            .iter()
+            .map(|(l, _, _)| {
+                let mut xy = [[f32::INFINITY; RANKED]; 2];
+                for (i, &t) in l.iter().take(RANKED).enumerate() {
+                    (xy[0][i], xy[1][i]) = (centers[t as usize][0], centers[t as usize][1]);
+                }
+                xy
+            })
+            .collect();
         Self {
             origin: lo,
             cols,
@@ -220,6 +233,7 @@ impl Candidates {
             fixed,
             quarters,
             quarter_sets,
+            short,
             k,
         }
     }
@@ -248,20 +262,22 @@ impl Candidates {
         if at != NO_SET {
             return &self.quarter_sets[at as usize..at as usize + self.k];
         }
-        self.k_nearest(p, centers, k, near, out);
+        self.k_nearest(c, p, centers, k, near, out);
         out
     }
 
-    /// The k anchors nearest to `p` (by distance, then index), in ascending index order.
+    /// The k anchors nearest to `p`, in cell `c` (by distance, then index), in ascending index
+    /// order.
     fn k_nearest(
         &self,
+        c: usize,
         p: &[f32; 3],
         centers: &[[f32; 2]],
         k: usize,
         near: &mut Vec<(f32, u32)>,
         out: &mut Vec<u32>,
     ) {
-        let list = self.of(p);
+        let list = self.list(c);
         let d2 = |t: u32| {
             let q = centers[t as usize];
             (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)
@@ -271,20 +287,20 @@ impl Candidates {
             // A short list (the usual case): each candidate's rank among all of them (by
             // distance, then place in the list, which is ascending index), counted over a
             // padded block without branches; what is kept stays in ascending index.
-            let mut d = [f32::INFINITY; RANKED];
-            for (d, &t) in d.iter_mut().zip(list) {
-                *d = d2(t);
-            }
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: AVX2 is there.
-                let keep = unsafe { ranked_avx2(&d, list.len(), k) };
+                let keep = unsafe { ranked_avx2(&self.short[c], p, list.len(), k) };
                 out.extend(
                     (0..list.len())
                         .filter(|i| keep & (1 << i) != 0)
                         .map(|i| list[i]),
                 );
                 return;
+            }
+            let mut d = [f32::INFINITY; RANKED];
+            for (d, &t) in d.iter_mut().zip(list) {
+                *d = d2(t);
             }
             for (i, &t) in list.iter().enumerate() {
                 let di = d[i];
@@ -329,25 +345,25 @@ impl Candidates {
     fn list(&self, c: usize) -> &[u32] {
         &self.items[self.start[c] as usize..self.start[c + 1] as usize]
     }
-
-    fn of(&self, p: &[f32; 3]) -> &[u32] {
-        self.list(self.cell_of(p))
-    }
 }
 
-/// Bit i set for each of the first `n` of `d` whose rank among all 8 (by value, then place) is
-/// below `k`: the counts of [`Candidates::k_nearest`]'s short-list loop, 8 comparisons at a
-/// time.
+/// Bit i set for each of the first `n` candidates of a cell (centres `xy`, x then y, padded
+/// with +∞) whose rank among all 8 by squared distance to `p` (then place) is below `k`: the
+/// distances and counts of [`Candidates::k_nearest`]'s short-list loop, 8 at a time.
 ///
 /// # Safety
 /// The CPU has AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn ranked_avx2(d: &[f32; RANKED], n: usize, k: usize) -> u32 {
+unsafe fn ranked_avx2(xy: &[[f32; RANKED]; 2], p: &[f32; 3], n: usize, k: usize) -> u32 {
     use std::arch::x86_64::*;
     // One 256-bit register holds the whole padded list.
     const { assert!(RANKED == 8) };
-    let all = _mm256_loadu_ps(d.as_ptr());
+    let dx = _mm256_sub_ps(_mm256_set1_ps(p[0]), _mm256_loadu_ps(xy[0].as_ptr()));
+    let dy = _mm256_sub_ps(_mm256_set1_ps(p[1]), _mm256_loadu_ps(xy[1].as_ptr()));
+    let all = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
+    let mut d = [0f32; RANKED];
+    _mm256_storeu_ps(d.as_mut_ptr(), all);
     let mut keep = 0;
     for (i, &di) in d.iter().enumerate().take(n) {
         let x = _mm256_set1_ps(di);
