@@ -35,6 +35,10 @@ pub struct PredictArgs {
     /// Override DBSCAN's minimum neighbourhood of a core point (methods that use the model).
     #[arg(long)]
     dbscan_min_points: Option<usize>,
+    /// Override how many of the nearest thing anchors each point is scored against (methods
+    /// that use the model).
+    #[arg(long)]
+    k_nearest: Option<usize>,
 }
 
 #[derive(clap::Args)]
@@ -69,6 +73,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         score_threshold: args.score_threshold,
         dbscan_eps: args.dbscan_eps,
         dbscan_min_points: args.dbscan_min_points,
+        k_nearest: args.k_nearest,
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(
@@ -121,6 +126,10 @@ pub struct TuneArgs {
     /// As for `osis eval`.
     #[arg(long)]
     range: Option<f32>,
+    /// Score each point against this many of its nearest thing anchors, while tuning and in
+    /// the tuned weights' config (default: the weights' own k).
+    #[arg(long)]
+    k_nearest: Option<usize>,
 }
 
 pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
@@ -138,6 +147,7 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         &args.grid,
         args.min_points,
         args.range,
+        args.k_nearest,
         &work,
     );
     // The predictions are scratch; they go whatever the outcome.
@@ -167,7 +177,9 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     {
         println!("{c}: τ = {t} ({n} instances)");
     }
+    println!("k nearest thing anchors per point: {}", report.k_nearest);
     weights.config.inference.class_score_thresholds = report.picked.clone();
+    weights.config.inference.k_nearest = report.k_nearest;
     weights.config.validate()?;
     let record = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),

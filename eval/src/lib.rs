@@ -215,6 +215,8 @@ pub struct Overrides {
     pub dbscan_eps: Option<f32>,
     /// DBSCAN's minimum neighbourhood of a core point.
     pub dbscan_min_points: Option<usize>,
+    /// How many of the nearest thing anchors a point is scored against.
+    pub k_nearest: Option<usize>,
 }
 
 impl Overrides {
@@ -228,6 +230,9 @@ impl Overrides {
         }
         if let Some(m) = self.dbscan_min_points {
             inf.dbscan_min_points = m;
+        }
+        if let Some(k) = self.k_nearest {
+            inf.k_nearest = k;
         }
         inf
     }
@@ -466,11 +471,13 @@ mod tests {
             (
                 kept.dbscan_eps,
                 kept.dbscan_min_points,
+                kept.k_nearest,
                 &kept.class_score_thresholds
             ),
             (
                 base.dbscan_eps,
                 base.dbscan_min_points,
+                base.k_nearest,
                 &base.class_score_thresholds
             )
         );
@@ -478,23 +485,41 @@ mod tests {
             score_threshold: Some(0.7),
             dbscan_eps: Some(0.3),
             dbscan_min_points: Some(9),
+            k_nearest: Some(2),
         };
         let inf = o.apply(base.clone());
         assert_eq!(
-            (inf.score_threshold, inf.dbscan_eps, inf.dbscan_min_points),
-            (0.7, 0.3, 9)
+            (
+                inf.score_threshold,
+                inf.dbscan_eps,
+                inf.dbscan_min_points,
+                inf.k_nearest
+            ),
+            (0.7, 0.3, 9, 2)
         );
         // One τ for all replaces the per-class ones; the rest stays.
         assert!(inf.class_score_thresholds.is_empty());
-        assert_eq!((inf.beta, inf.k_nearest), (base.beta, base.k_nearest));
+        assert_eq!(inf.beta, base.beta);
         // A bad value is refused when the session takes the settings, by name.
-        let bad = Overrides {
-            dbscan_eps: Some(-1.0),
-            ..Overrides::default()
+        for (bad, name) in [
+            (
+                Overrides {
+                    dbscan_eps: Some(-1.0),
+                    ..Overrides::default()
+                },
+                "dbscan_eps",
+            ),
+            (
+                Overrides {
+                    k_nearest: Some(0),
+                    ..Overrides::default()
+                },
+                "k_nearest",
+            ),
+        ] {
+            let e = bad.apply(base.clone()).validate().unwrap_err().to_string();
+            assert!(e.contains(name), "{e}");
         }
-        .apply(base);
-        let e = bad.validate().unwrap_err().to_string();
-        assert!(e.contains("dbscan_eps"), "{e}");
     }
 
     #[test]

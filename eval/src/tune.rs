@@ -30,6 +30,8 @@ pub struct TuneReport {
     /// The τ picked per class.
     #[serde(serialize_with = "shortest")]
     pub picked: Vec<f32>,
+    /// How many of the nearest thing anchors each point was scored against.
+    pub k_nearest: usize,
 }
 
 /// f32s as their shortest decimal forms (0.9995, not 0.9994999766349792).
@@ -46,15 +48,17 @@ fn shortest<S: serde::Serializer>(v: &[f32], s: S) -> std::result::Result<S::Ok,
     seq.end()
 }
 
-/// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`). Each
-/// class takes its best PQ on the grid (the higher τ on a tie); a class absent from every
-/// split keeps the model's τ.
+/// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`), each point
+/// scored against its `k_nearest` nearest thing anchors (None: the model's k). Each class
+/// takes its best PQ on the grid (the higher τ on a tie); a class absent from every split
+/// keeps the model's τ.
 pub fn tune_thresholds(
     model: Arc<Model>,
     datasets: &[Dataset],
     grid: &[f32],
     min_points: u64,
     range: Option<f32>,
+    k_nearest: Option<usize>,
     work: &Path,
 ) -> Result<TuneReport> {
     if grid.is_empty() || grid.iter().any(|t| !(0.0..=1.0).contains(t)) {
@@ -81,6 +85,7 @@ pub fn tune_thresholds(
             let out = work.join(format!("tau{g}-split{d}"));
             let overrides = Overrides {
                 score_threshold: Some(tau),
+                k_nearest,
                 ..Overrides::default()
             };
             predict(
@@ -128,5 +133,6 @@ pub fn tune_thresholds(
         pq,
         instances,
         picked,
+        k_nearest: k_nearest.unwrap_or(cfg.inference.k_nearest),
     })
 }
