@@ -87,8 +87,8 @@ struct Candidates {
     /// [`NO_SET`].
     quarters: Vec<[u32; 4]>,
     quarter_sets: Vec<u32>,
-    /// Per cell with at most [`RANKED`] candidates: their centres' x and y side by side,
-    /// padded with +∞ (at an infinite distance).
+    /// Per cell: its first [`RANKED`] candidates' centres, x and y side by side, padded with
+    /// +∞ (at an infinite distance); read for the cells with no more candidates than that.
     short: Vec<[[f32; RANKED]; 2]>,
     k: usize,
 }
@@ -387,8 +387,8 @@ struct Work {
     /// where a point has fewer.
     sets: Vec<u32>,
     /// A chunk's scores, competitor-major: row r holds competitor r's score of every point
-    /// of the chunk (−∞ where a point has fewer competitors), so that the softmax runs across
-    /// points, [`LANES`] at a time.
+    /// of the chunk (−∞ for a competitor a point lacks, and past the chunk's last point), so
+    /// that the softmax runs across points, [`LANES`] at a time.
     rows: Vec<f32>,
 }
 
