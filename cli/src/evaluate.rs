@@ -39,6 +39,10 @@ pub struct PredictArgs {
     /// that use the model).
     #[arg(long)]
     k_nearest: Option<usize>,
+    /// Override the rotated-box IoU above which NMS drops the lower-scored of two anchors
+    /// (methods that use the model).
+    #[arg(long)]
+    nms_iou: Option<f32>,
 }
 
 #[derive(clap::Args)]
@@ -74,6 +78,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         dbscan_eps: args.dbscan_eps,
         dbscan_min_points: args.dbscan_min_points,
         k_nearest: args.k_nearest,
+        nms_iou_threshold: args.nms_iou,
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(

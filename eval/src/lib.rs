@@ -217,6 +217,8 @@ pub struct Overrides {
     pub dbscan_min_points: Option<usize>,
     /// How many of the nearest thing anchors a point is scored against.
     pub k_nearest: Option<usize>,
+    /// The rotated-box IoU above which NMS drops the lower-scored of two anchors.
+    pub nms_iou_threshold: Option<f32>,
 }
 
 impl Overrides {
@@ -233,6 +235,9 @@ impl Overrides {
         }
         if let Some(k) = self.k_nearest {
             inf.k_nearest = k;
+        }
+        if let Some(iou) = self.nms_iou_threshold {
+            inf.nms_iou_threshold = iou;
         }
         inf
     }
@@ -472,12 +477,14 @@ mod tests {
                 kept.dbscan_eps,
                 kept.dbscan_min_points,
                 kept.k_nearest,
+                kept.nms_iou_threshold,
                 &kept.class_score_thresholds
             ),
             (
                 base.dbscan_eps,
                 base.dbscan_min_points,
                 base.k_nearest,
+                base.nms_iou_threshold,
                 &base.class_score_thresholds
             )
         );
@@ -486,6 +493,7 @@ mod tests {
             dbscan_eps: Some(0.3),
             dbscan_min_points: Some(9),
             k_nearest: Some(2),
+            nms_iou_threshold: Some(0.3),
         };
         let inf = o.apply(base.clone());
         assert_eq!(
@@ -493,9 +501,10 @@ mod tests {
                 inf.score_threshold,
                 inf.dbscan_eps,
                 inf.dbscan_min_points,
-                inf.k_nearest
+                inf.k_nearest,
+                inf.nms_iou_threshold
             ),
-            (0.7, 0.3, 9, 2)
+            (0.7, 0.3, 9, 2, 0.3)
         );
         // One τ for all replaces the per-class ones; the rest stays.
         assert!(inf.class_score_thresholds.is_empty());
@@ -515,6 +524,13 @@ mod tests {
                     ..Overrides::default()
                 },
                 "k_nearest",
+            ),
+            (
+                Overrides {
+                    nms_iou_threshold: Some(1.5),
+                    ..Overrides::default()
+                },
+                "nms_iou_threshold",
             ),
         ] {
             let e = bad.apply(base.clone()).validate().unwrap_err().to_string();
