@@ -30,9 +30,9 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::interp::floor;
-use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
+use crate::lanes::{sq_dist, tree_sum};
 
 /// Largest feature dimension [`dbscan`] accepts (3 + an embedding of up to 29).
 pub const MAX_DIM: usize = 32;
@@ -64,7 +64,9 @@ fn box_gap2(a: (&[f32], &[f32]), b: (&[f32], &[f32])) -> f32 {
             acc[k] += g * g;
         }
     }
-    acc.iter().sum()
+    // sq_dist's order of adds: each lane's gap is at most that of any two points of the boxes,
+    // so the sum is at most their distance, to the last bit.
+    tree_sum(&acc)
 }
 
 /// The larger of two finite floats, as one vector instruction (`f32::max` also orders NaN,
@@ -1055,6 +1057,44 @@ mod tests {
         // With min_points 4, 1.0 is a border point of both clusters and joins the first.
         let l = dbscan(&f, 1, 0.5, 4).unwrap();
         assert_eq!(l, vec![0, 0, 0, 0, 1, 1, 1]);
+    }
+
+    #[test]
+    fn two_cells_pruned_by_their_boxes_only_when_no_pair_is_within_eps() {
+        // Two points in neighbouring cells (on the 3 widest axes, cells of eps / 2) whose
+        // distance is eps² to the last bit when its lanes are added in sq_dist's tree, and one
+        // ulp more when added one after another: the box test must add them as sq_dist does,
+        // or it prunes a pair that is within eps (two clusters instead of one).
+        let q = [
+            -0.114_619_08_f32,
+            -0.062_666_15,
+            0.264_560_52,
+            -0.179_278_08,
+            0.292_931_35,
+            0.154_983_52,
+            -0.084_127_84,
+            0.084_908_15,
+            -0.071_411_07,
+            -0.071_104_24,
+            0.002_281_77,
+        ];
+        let eps = 0.503_461_6_f32;
+        let mut f = vec![0.0; 11];
+        f.extend_from_slice(&q);
+        let d2 = sq_dist(&f[..11], &f[11..]);
+        assert!(d2 <= eps * eps, "the pair is within eps");
+        // Lane k holds q_k² + q_{k+8}², as the 16-float padded rows give it.
+        let mut lanes = [0f32; 8];
+        for (k, v) in q.iter().enumerate() {
+            lanes[k % 8] += v * v;
+        }
+        let sequential: f32 = lanes.iter().sum();
+        assert!(
+            sequential > eps * eps,
+            "one after another, the lanes round above eps²"
+        );
+        assert_eq!(dbscan(&f, 11, eps, 2).unwrap(), vec![0, 0]);
+        assert_eq!(reference(&f, 11, eps, 2), vec![0, 0]);
     }
 
     #[test]

@@ -26,11 +26,19 @@ pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
             block(&mut acc, x, y);
         }
     }
-    let mut sum = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    let mut sum = tree_sum(&acc);
     for (x, y) in ar.iter().zip(br) {
         sum += (x - y) * (x - y);
     }
     sum
+}
+
+/// The 8 lanes of an accumulator summed as [`sq_dist`] sums them: a tree, a short chain of
+/// dependent adds. The rounding of a sum is monotone in its terms, so lanes that are each at
+/// most another accumulator's sum to at most its sum (DBSCAN's box gaps rely on it).
+#[inline(always)]
+pub fn tree_sum(acc: &[f32; 8]) -> f32 {
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
 }
 
 /// The x, y and z of 8 points, each in one register (for the AVX2 paths).
