@@ -126,7 +126,8 @@ struct Frame {
     /// Newest-sweep points inside the region, and their index in the pushed sweep.
     pts: Vec<[f32; 3]>,
     idx: Vec<u32>,
-    /// How many points of each chunk of the newest sweep lie inside the region.
+    /// How many entries of each chunk of [`CHUNK`] a filter on the pool kept (the newest sweep's
+    /// points inside the region, then the unknown points).
     kept: Vec<usize>,
     /// The thing and point branches as (h, w, C).
     thing_hwc: Vec<f32>,
@@ -135,8 +136,31 @@ struct Frame {
     emb: Vec<f32>,
     assoc: Vec<Association>,
     /// Indices (into `pts`) of the unknown points and their eq. (2) features.
-    unknown: Vec<usize>,
+    unknown: Vec<u32>,
     features: Vec<f32>,
+}
+
+/// The unknown points grouped by DBSCAN cluster, kept from frame to frame.
+#[derive(Debug, Default)]
+struct Clusters {
+    /// Per cluster, where its members start in `members`; one extra entry closes the last.
+    start: Vec<usize>,
+    /// Indices (into the region's points) of the clustered points, cluster after cluster.
+    members: Vec<u32>,
+}
+
+/// Entries per chunk of the filters that run on the pool.
+const CHUNK: usize = 16 * 1024;
+
+/// Close up a buffer filtered in chunks of `chunk` entries: chunk c's first `kept[c]` entries
+/// move down behind the previous chunks' kept ones, and the rest is cut off.
+fn close_up<T: Copy>(v: &mut Vec<T>, chunk: usize, kept: &[usize]) {
+    let mut len = 0;
+    for (c, &k) in kept.iter().enumerate() {
+        v.copy_within(c * chunk..c * chunk + k, len);
+        len += k;
+    }
+    v.truncate(len);
 }
 
 /// One sensor stream: its last T sweeps and its inference parameters. Use from one thread at a
@@ -152,6 +176,8 @@ pub struct Session {
     keep_embeddings: bool,
     /// DBSCAN's working memory, reused from frame to frame.
     dbscan: Dbscan,
+    /// DBSCAN's clusters as member lists, reused from frame to frame.
+    clusters: Clusters,
     /// The per-point buffers of `segment`, reused from frame to frame.
     frame: Frame,
     /// The network's maps and outputs, reused from frame to frame.
@@ -170,6 +196,7 @@ impl Session {
             input: Vec::new(),
             keep_embeddings: false,
             dbscan: Dbscan::default(),
+            clusters: Clusters::default(),
             frame: Frame::default(),
             ws: Workspace::default(),
             pool: None,
@@ -305,7 +332,6 @@ impl Session {
         let fr = &mut self.frame;
         // Kept in chunks on the pool, each written without a branch (every point is stored, and
         // the count moves past it when it is inside), then the chunks closed up in order.
-        const CHUNK: usize = 16 * 1024;
         let n = newest.points.len();
         fr.pts.resize(n, [0.0; 3]);
         fr.idx.resize(n, 0);
@@ -327,14 +353,8 @@ impl Session {
                     kept
                 }),
         );
-        let mut kept = 0;
-        for (c, &k) in fr.kept.iter().enumerate() {
-            fr.pts.copy_within(c * CHUNK..c * CHUNK + k, kept);
-            fr.idx.copy_within(c * CHUNK..c * CHUNK + k, kept);
-            kept += k;
-        }
-        fr.pts.truncate(kept);
-        fr.idx.truncate(kept);
+        close_up(&mut fr.pts, CHUNK, &fr.kept);
+        close_up(&mut fr.idx, CHUNK, &fr.kept);
         decode::to_hwc(&raw.point, f * cfg.z_bins, h * w, &mut fr.point_hwc);
         decode::point_embeddings(cfg, &fr.point_hwc, &fr.pts, &mut fr.emb);
         let t_dec = Instant::now();
@@ -358,9 +378,24 @@ impl Session {
         let t_assoc = Instant::now();
 
         // 5. Open-set: DBSCAN of the unknown points over eq. (2), then the result.
-        fr.unknown.clear();
-        fr.unknown
-            .extend((0..fr.pts.len()).filter(|&i| fr.assoc[i].assignment == Assignment::Unknown));
+        // The unknown points, found in chunks on the pool as the region's points were.
+        fr.unknown.resize(fr.pts.len(), 0);
+        fr.kept.clear();
+        fr.kept.par_extend(
+            fr.unknown
+                .par_chunks_mut(CHUNK)
+                .zip(fr.assoc.par_chunks(CHUNK))
+                .enumerate()
+                .map(|(c, (out, assoc))| {
+                    let mut kept = 0;
+                    for (i, a) in assoc.iter().enumerate() {
+                        out[kept] = (c * CHUNK + i) as u32;
+                        kept += usize::from(a.assignment == Assignment::Unknown);
+                    }
+                    kept
+                }),
+        );
+        close_up(&mut fr.unknown, CHUNK, &fr.kept);
         let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
         // Every value is written below: the buffer is only sized, with room to spare when it
         // grows (sized exactly, it grew again in the next frame with a few more points).
@@ -370,15 +405,23 @@ impl Session {
             fr.features.reserve(len + len / 2);
         }
         fr.features.resize(len, 0.0);
-        for (dst, &i) in fr.features.chunks_exact_mut(3 + f).zip(&fr.unknown) {
-            let (xyz, phi) = dst.split_at_mut(3);
-            for (d, v) in xyz.iter_mut().zip(&fr.pts[i]) {
-                *d = v * sb;
-            }
-            for (d, v) in phi.iter_mut().zip(&fr.emb[i * f..(i + 1) * f]) {
-                *d = v * se;
-            }
-        }
+        const ROWS: usize = 1024;
+        let (pts, emb) = (&fr.pts, &fr.emb);
+        fr.features
+            .par_chunks_mut(ROWS * (3 + f))
+            .zip(fr.unknown.par_chunks(ROWS))
+            .for_each(|(rows, unknown)| {
+                for (dst, &i) in rows.chunks_exact_mut(3 + f).zip(unknown) {
+                    let i = i as usize;
+                    let (xyz, phi) = dst.split_at_mut(3);
+                    for (d, v) in xyz.iter_mut().zip(&pts[i]) {
+                        *d = v * sb;
+                    }
+                    for (d, v) in phi.iter_mut().zip(&emb[i * f..(i + 1) * f]) {
+                        *d = v * se;
+                    }
+                }
+            });
         // The thing instances need no clusters: they are put together on one thread while
         // DBSCAN runs (which leaves threads idle in its serial steps).
         let fr = &*fr;
@@ -395,6 +438,7 @@ impl Session {
             &fr.unknown,
             labels?,
             inf.min_unknown_points,
+            &mut self.clusters,
         );
         let t_end = Instant::now();
 
@@ -437,13 +481,13 @@ fn assemble_things(
     let mut class_ids = vec![CLASS_IGNORED; num_input];
     let mut instance_ids = vec![0u32; num_input];
     let num_things = cfg.num_things();
-    let mut thing_members: Vec<Vec<usize>> = vec![Vec::new(); anchors.len()];
+    let mut thing_members: Vec<Vec<u32>> = vec![Vec::new(); anchors.len()];
     for (i, a) in assoc.iter().enumerate() {
         let o = input_index[i] as usize;
         match a.assignment {
             Assignment::Thing(t) => {
                 class_ids[o] = anchors[t as usize].class as i32;
-                thing_members[t as usize].push(i);
+                thing_members[t as usize].push(i as u32);
             }
             Assignment::Stuff(s) => class_ids[o] = (num_things + s as usize) as i32,
             Assignment::Unknown => class_ids[o] = CLASS_UNKNOWN,
@@ -471,7 +515,7 @@ fn assemble_things(
             },
         });
         for &i in members {
-            instance_ids[input_index[i] as usize] = id;
+            instance_ids[input_index[i as usize] as usize] = id;
         }
     }
     Segmentation {
@@ -486,75 +530,102 @@ fn assemble_things(
 }
 
 /// Add the unknown clusters of at least `min_unknown_points` points to `seg` as instances,
-/// numbered on from its last; `labels` are DBSCAN's for the points `unknown`.
+/// numbered on from its last; `labels` are DBSCAN's for the points `unknown`. The clusters are
+/// measured side by side on the pool, then numbered in label order.
+#[allow(clippy::too_many_arguments)]
 fn add_unknown_instances(
     seg: &mut Segmentation,
     pts: &[[f32; 3]],
     input_index: &[u32],
     assoc: &[Association],
-    unknown: &[usize],
+    unknown: &[u32],
     labels: &[i32],
     min_unknown_points: usize,
+    clusters: &mut Clusters,
 ) {
+    // Members by cluster: a counting sort of the labelled points, in their order.
     let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
-    let mut cluster_members: Vec<Vec<usize>> = vec![Vec::new(); n_clusters];
-    for (k, &l) in labels.iter().enumerate() {
+    let Clusters { start, members } = clusters;
+    start.clear();
+    start.resize(n_clusters + 1, 0);
+    for &l in labels.iter().filter(|&&l| l != NOISE) {
+        start[l as usize + 1] += 1;
+    }
+    for c in 0..n_clusters {
+        start[c + 1] += start[c];
+    }
+    members.resize(start[n_clusters], 0);
+    for (&l, &i) in labels.iter().zip(unknown) {
         if l != NOISE {
-            cluster_members[l as usize].push(unknown[k]);
+            // start[l] is the next free slot of cluster l until the fill is done.
+            members[start[l as usize]] = i;
+            start[l as usize] += 1;
         }
     }
-    for members in cluster_members {
-        if members.len() < min_unknown_points.max(1) {
-            continue;
+    // Each start moved to its cluster's end, which is where the next one starts.
+    start.rotate_right(1);
+    start[0] = 0;
+    let (start, members) = (&*start, &*members);
+    let found: Vec<(usize, Instance)> = (0..n_clusters)
+        .into_par_iter()
+        .filter_map(|c| {
+            let members = &members[start[c]..start[c + 1]];
+            if members.len() < min_unknown_points.max(1) {
+                return None;
+            }
+            let spread = centroid_and_height(pts, members);
+            // Cluster members are points assigned Unknown, which all carry their U probability.
+            let score = members
+                .iter()
+                .map(|&i| {
+                    assoc[i as usize]
+                        .unknown_prob
+                        .expect("an unknown point has its U probability")
+                })
+                .sum::<f32>()
+                / members.len() as f32;
+            let instance = Instance {
+                id: 0,
+                class_id: CLASS_UNKNOWN,
+                is_unknown: true,
+                num_points: members.len() as u32,
+                score,
+                centroid: spread.0,
+                bbox: fit_box(pts, members, spread),
+            };
+            Some((c, instance))
+        })
+        .collect();
+    for (c, mut instance) in found {
+        instance.id = seg.instances.len() as u32 + 1;
+        for &i in &members[start[c]..start[c + 1]] {
+            seg.instance_ids[input_index[i as usize] as usize] = instance.id;
         }
-        let id = seg.instances.len() as u32 + 1;
-        let spread = centroid_and_height(pts, &members);
-        // Cluster members are points assigned Unknown, which all carry their U probability.
-        let score = members
-            .iter()
-            .map(|&i| {
-                assoc[i]
-                    .unknown_prob
-                    .expect("an unknown point has its U probability")
-            })
-            .sum::<f32>()
-            / members.len() as f32;
-        seg.instances.push(Instance {
-            id,
-            class_id: CLASS_UNKNOWN,
-            is_unknown: true,
-            num_points: members.len() as u32,
-            score,
-            centroid: spread.0,
-            bbox: fit_box(pts, &members, spread),
-        });
-        for &i in &members {
-            seg.instance_ids[input_index[i] as usize] = id;
-        }
+        seg.instances.push(instance);
     }
 }
 
-fn centroid_and_height(pts: &[[f32; 3]], members: &[usize]) -> ([f32; 3], f32, f32) {
+fn centroid_and_height(pts: &[[f32; 3]], members: &[u32]) -> ([f32; 3], f32, f32) {
     let n = members.len() as f64;
     let mut c = [0f64; 3];
     let (mut zmin, mut zmax) = (f32::INFINITY, f32::NEG_INFINITY);
-    for &i in members {
+    for p in members.iter().map(|&i| pts[i as usize]) {
         for k in 0..3 {
-            c[k] += pts[i][k] as f64;
+            c[k] += p[k] as f64;
         }
-        zmin = zmin.min(pts[i][2]);
-        zmax = zmax.max(pts[i][2]);
+        zmin = zmin.min(p[2]);
+        zmax = zmax.max(p[2]);
     }
     (c.map(|v| (v / n) as f32), zmin, zmax)
 }
 
 /// A box around points, aligned with the principal axis of their horizontal spread; `spread`
 /// is their [`centroid_and_height`].
-fn fit_box(pts: &[[f32; 3]], members: &[usize], spread: ([f32; 3], f32, f32)) -> Box3 {
+fn fit_box(pts: &[[f32; 3]], members: &[u32], spread: ([f32; 3], f32, f32)) -> Box3 {
     let (c, zmin, zmax) = spread;
     let (mut sxx, mut syy, mut sxy) = (0f64, 0f64, 0f64);
-    for &i in members {
-        let (dx, dy) = ((pts[i][0] - c[0]) as f64, (pts[i][1] - c[1]) as f64);
+    for p in members.iter().map(|&i| pts[i as usize]) {
+        let (dx, dy) = ((p[0] - c[0]) as f64, (p[1] - c[1]) as f64);
         sxx += dx * dx;
         syy += dy * dy;
         sxy += dx * dy;
@@ -562,8 +633,8 @@ fn fit_box(pts: &[[f32; 3]], members: &[usize], spread: ([f32; 3], f32, f32)) ->
     let yaw = 0.5 * (2.0 * sxy).atan2(sxx - syy);
     let (s, co) = (yaw.sin() as f32, yaw.cos() as f32);
     let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-    for &i in members {
-        let (dx, dy) = (pts[i][0] - c[0], pts[i][1] - c[1]);
+    for p in members.iter().map(|&i| pts[i as usize]) {
+        let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
         let (a, b) = (dx * co + dy * s, -dx * s + dy * co);
         lo = [lo[0].min(a), lo[1].min(b)];
         hi = [hi[0].max(a), hi[1].max(b)];
