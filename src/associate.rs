@@ -1,13 +1,15 @@
 //! Closed-set perception: each point is scored against the prototypes of its k nearest thing
 //! anchors and every stuff prototype by eq. (1), and against the learned constant U; the argmax
-//! is its instance, and U means "unknown".
+//! is its instance, and U means "unknown". With a box gate (not in the paper, which predicts
+//! boxes for supervision only), a thing anchor whose BEV box, grown by a margin, does not hold
+//! the point drops out of its competitors.
 
 use std::num::NonZero;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
-use crate::decode::Prototype;
+use crate::decode::{Anchor, Prototype};
 use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
@@ -64,6 +66,42 @@ pub struct Association {
 pub struct ThingSet<'a> {
     pub centers: &'a [[f32; 2]],
     pub prototypes: &'a [Prototype],
+    /// Where set, a point competes only with those of its k nearest anchors whose box holds it.
+    pub gate: Option<BoxGate<'a>>,
+}
+
+/// The anchors' BEV boxes (one per thing prototype), each grown by `margin` (m) on every side.
+#[derive(Clone, Copy)]
+pub struct BoxGate<'a> {
+    pub anchors: &'a [Anchor],
+    pub margin: f32,
+}
+
+/// One grown box in its own frame: the centre, the heading's cosine and sine, and the half
+/// length and half width.
+#[derive(Clone, Copy)]
+struct GrownBox {
+    center: [f32; 2],
+    cos_sin: [f32; 2],
+    half: [f32; 2],
+}
+
+impl GrownBox {
+    fn new(a: &Anchor, margin: f32) -> Self {
+        let (s, c) = a.yaw.sin_cos();
+        Self {
+            center: a.center,
+            cos_sin: [c, s],
+            half: [0.5 * a.length + margin, 0.5 * a.width + margin],
+        }
+    }
+
+    /// Whether the box holds `p` (its edges included), seen from above.
+    fn holds(&self, p: &[f32; 3]) -> bool {
+        let (dx, dy) = (p[0] - self.center[0], p[1] - self.center[1]);
+        let [c, s] = self.cos_sin;
+        (dx * c + dy * s).abs() <= self.half[0] && (dy * c - dx * s).abs() <= self.half[1]
+    }
 }
 
 /// Side of the cells over which the k nearest anchors are looked up (m).
@@ -546,7 +584,7 @@ unsafe fn scores_avx2(
 
 /// Associate every point (with embedding `embeddings[i*F..(i+1)*F]`) to a prototype or U,
 /// into `out` (one per point). A point competes against its k nearest thing anchors (ties to
-/// the lower index), every stuff prototype and U.
+/// the lower index; with a gate, those whose grown box holds it), every stuff prototype and U.
 #[allow(clippy::too_many_arguments)]
 pub fn associate(
     points: &[[f32; 3]],
@@ -561,6 +599,13 @@ pub fn associate(
     assert_eq!(embeddings.len(), points.len() * dim);
     assert_eq!(things.centers.len(), things.prototypes.len());
     let n_things = things.prototypes.len();
+    let boxes: Option<Vec<GrownBox>> = things.gate.map(|g| {
+        assert_eq!(g.anchors.len(), n_things);
+        g.anchors
+            .iter()
+            .map(|a| GrownBox::new(a, g.margin))
+            .collect()
+    });
     let k = k_nearest.max(1);
     // With no more prototypes than k, every point sees all of them: no search needed.
     let candidates =
@@ -618,14 +663,18 @@ pub fn associate(
             rows.resize(n_rows * CHUNK, f32::NEG_INFINITY);
             sets.clear();
             sets.resize(first_stuff * CHUNK, n_things as u32);
-            // Each point's k nearest anchors.
+            // Each point's k nearest anchors; one whose box does not hold it (with a gate)
+            // becomes the competitor that never wins.
             for (i, p) in pts.iter().enumerate() {
                 let chosen: &[u32] = match &candidates {
                     Some(c) => c.nearest(p, things.centers, k, near, buf),
                     None => &all,
                 };
                 for (r, &t) in chosen.iter().enumerate() {
-                    sets[r * CHUNK + i] = t;
+                    sets[r * CHUNK + i] = match &boxes {
+                        Some(b) if !b[t as usize].holds(p) => n_things as u32,
+                        _ => t,
+                    };
                 }
             }
             // Scores and the argmax: 8 points at a time where the CPU has AVX2, point by
@@ -788,14 +837,49 @@ mod tests {
         let centers: Vec<[f32; 2]> = (0..40).map(|_| [v(-30.0, 30.0), v(-30.0, 30.0)]).collect();
         let protos: Vec<Prototype> = (0..40).map(|_| proto(&mut v)).collect();
         let stuff = vec![proto(&mut v), proto(&mut v)];
-        for (n_things, k) in [(40, 4), (3, 4), (40, 7)] {
+        let anchors: Vec<Anchor> = centers
+            .iter()
+            .map(|&center| Anchor {
+                class: 0,
+                score: 1.0,
+                center,
+                length: v(1.0, 12.0),
+                width: v(0.5, 6.0),
+                yaw: v(-1.57, 1.57),
+            })
+            .collect();
+        // Whether a box grown by m holds p: p on the inner side of each edge of its corners
+        // (counter-clockwise), a second way to the gate's test in the box's frame.
+        let holds = |a: &Anchor, m: f32, p: &[f32; 3]| {
+            let grown = Anchor {
+                length: a.length + 2.0 * m,
+                width: a.width + 2.0 * m,
+                ..a.clone()
+            };
+            let c = grown.corners();
+            (0..4).all(|e| {
+                let (q, r) = (c[e], c[(e + 1) % 4]);
+                (r[0] - q[0]) * (p[1] - q[1]) - (r[1] - q[1]) * (p[0] - q[0]) >= 0.0
+            })
+        };
+        for (n_things, k, margin) in [
+            (40, 4, None),
+            (3, 4, None),
+            (40, 7, None),
+            (40, 4, Some(1.5)),
+            (3, 4, Some(0.0)),
+        ] {
             let things = ThingSet {
                 centers: &centers[..n_things],
                 prototypes: &protos[..n_things],
+                gate: margin.map(|margin| BoxGate {
+                    anchors: &anchors[..n_things],
+                    margin,
+                }),
             };
             let mut out = Vec::new();
             associate(&points, &emb, f, &things, &stuff, -2.0, k, &mut out);
-            let mut unknown = 0;
+            let (mut unknown, mut gated, mut kept) = (0, 0, 0);
             for (i, p) in points.iter().enumerate() {
                 let phi = &emb[i * f..(i + 1) * f];
                 let mut near: Vec<(f32, u32)> = things
@@ -807,6 +891,11 @@ mod tests {
                 near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                 let mut chosen: Vec<u32> = near.iter().take(k).map(|n| n.1).collect();
                 chosen.sort_unstable();
+                if let Some(m) = margin {
+                    let before = chosen.len();
+                    chosen.retain(|&t| holds(&anchors[t as usize], m, p));
+                    (gated, kept) = (gated + before - chosen.len(), kept + chosen.len());
+                }
                 let mut scored: Vec<(Assignment, f32)> = chosen
                     .iter()
                     .map(|&t| {
@@ -842,8 +931,12 @@ mod tests {
                 }
                 unknown += usize::from(best.0 == Assignment::Unknown);
             }
-            // Both kinds of point, and blocks of lanes with and without unknown points.
+            // Both kinds of point, and blocks of lanes with and without unknown points; with a
+            // gate, some anchors in and some out.
             assert!(unknown > 0 && unknown < points.len(), "{unknown} unknown");
+            if margin.is_some() {
+                assert!(gated > 0 && kept > 0, "{gated} out, {kept} in");
+            }
             let blocks = out
                 .chunks(LANES)
                 .map(|b| b.iter().any(|a| a.unknown_prob.is_some()));
@@ -887,6 +980,7 @@ mod tests {
         let things = ThingSet {
             centers: &[[0.0, 0.0]],
             prototypes: std::slice::from_ref(&b),
+            gate: None,
         };
         let pts = [[0.0, 0.0, 0.0]];
         let run = |u: f32| {
@@ -969,6 +1063,7 @@ mod tests {
         let things = ThingSet {
             centers: &centers,
             prototypes: &protos,
+            gate: None,
         };
         let pts = [[9.0, 0.0, 0.0]];
         let mut r = Vec::new();
@@ -977,5 +1072,63 @@ mod tests {
         let mut r = Vec::new();
         associate(&pts, &[0.0], 1, &things, &[], -100.0, 10, &mut r);
         assert_eq!(r[0].assignment, Assignment::Thing(9));
+    }
+
+    #[test]
+    fn a_gated_anchor_whose_box_misses_the_point_does_not_compete() {
+        // One anchor 4 m long and 2 m wide, turned 90°: it covers |x| ≤ 1, |y| ≤ 2. Its
+        // prototype matches φ exactly; the stuff one less well, U least.
+        let anchor = Anchor {
+            class: 0,
+            score: 1.0,
+            center: [0.0, 0.0],
+            length: 4.0,
+            width: 2.0,
+            yaw: std::f32::consts::FRAC_PI_2,
+        };
+        let thing = Prototype {
+            mu: vec![0.0],
+            log_var: 0.0,
+        };
+        let stuff = Prototype {
+            mu: vec![1.0],
+            log_var: 0.0,
+        };
+        let run = |p: [f32; 3], margin: Option<f32>, stuff: &[Prototype]| {
+            let things = ThingSet {
+                centers: &[anchor.center],
+                prototypes: std::slice::from_ref(&thing),
+                gate: margin.map(|margin| BoxGate {
+                    anchors: std::slice::from_ref(&anchor),
+                    margin,
+                }),
+            };
+            let mut r = Vec::new();
+            associate(&[p], &[0.0], 1, &things, stuff, -100.0, 1, &mut r);
+            r[0]
+        };
+        let stuff = std::slice::from_ref(&stuff);
+        let inside = [0.9, 1.9, 0.0];
+        let beside = [1.5, 0.0, 0.0]; // 0.5 m past a long side
+        let beyond = [0.0, 2.5, 0.0]; // 0.5 m past a short side
+        assert_eq!(run(beside, None, stuff).assignment, Assignment::Thing(0));
+        assert_eq!(
+            run(inside, Some(0.0), stuff).assignment,
+            Assignment::Thing(0)
+        );
+        for p in [beside, beyond] {
+            let out = run(p, Some(0.4), stuff);
+            assert_eq!(out.assignment, Assignment::Stuff(0), "{p:?}");
+            assert_eq!(out.unknown_prob, None);
+            assert_eq!(
+                run(p, Some(0.6), stuff).assignment,
+                Assignment::Thing(0),
+                "{p:?}"
+            );
+        }
+        // With no stuff class, a gated-out point has U alone: U's probability is 1.
+        let out = run(beside, Some(0.0), &[]);
+        assert_eq!(out.assignment, Assignment::Unknown);
+        assert_eq!(out.unknown_prob, Some(1.0));
     }
 }

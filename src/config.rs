@@ -81,6 +81,11 @@ pub struct InferenceConfig {
     pub nms_iou_threshold: f32,
     /// k: each point is scored against the prototypes of its k nearest thing anchors (plus all stuff).
     pub k_nearest: usize,
+    /// The box gate (not in the paper, whose boxes serve only as supervision): where set, a
+    /// point competes only with those of its k nearest thing anchors whose BEV box, grown by
+    /// this margin (m) on every side, holds it. None: all k, as in the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thing_box_margin: Option<f32>,
     /// β of eq. (2): weight of the 3D distance against the embedding distance in DBSCAN.
     pub beta: f32,
     /// DBSCAN radius in the combined space of eq. (2).
@@ -151,6 +156,12 @@ impl InferenceConfig {
         }
         if self.k_nearest == 0 {
             return bad("k_nearest must be at least 1".into());
+        }
+        if let Some(m) = self
+            .thing_box_margin
+            .filter(|m| !(m.is_finite() && *m >= 0.0))
+        {
+            return bad(format!("thing_box_margin must be finite and ≥ 0, got {m}"));
         }
         if !(0.0..=1.0).contains(&self.beta) {
             return bad(format!("beta must be in [0, 1], got {}", self.beta));
@@ -250,6 +261,7 @@ impl ModelConfig {
                 max_anchors: 1000,
                 nms_iou_threshold: 0.1,
                 k_nearest: 4,
+                thing_box_margin: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -291,6 +303,7 @@ impl ModelConfig {
                 max_anchors: 500,
                 nms_iou_threshold: 0.1,
                 k_nearest: 4,
+                thing_box_margin: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -328,6 +341,7 @@ impl ModelConfig {
                 max_anchors: 200,
                 nms_iou_threshold: 0.1,
                 k_nearest: 4,
+                thing_box_margin: None,
                 beta: 0.5,
                 dbscan_eps: 0.8,
                 dbscan_min_points: 3,

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use crate::associate::{associate, Assignment, Association, ThingSet};
+use crate::associate::{associate, Assignment, Association, BoxGate, ThingSet};
 use crate::bev;
 use crate::cluster::{Dbscan, NOISE};
 use crate::config::{InferenceConfig, ModelConfig};
@@ -364,6 +364,10 @@ impl Session {
         let things = ThingSet {
             centers: &centers,
             prototypes: &thing_protos,
+            gate: inf.thing_box_margin.map(|margin| BoxGate {
+                anchors: &anchors,
+                margin,
+            }),
         };
         associate(
             &fr.pts,

@@ -43,6 +43,25 @@ pub struct PredictArgs {
     /// (methods that use the model).
     #[arg(long)]
     nms_iou: Option<f32>,
+    /// Override the box gate: a point competes only with those of its nearest thing anchors
+    /// whose BEV box, grown by this margin (m), holds it; `off` for none, as in the paper
+    /// (methods that use the model).
+    #[arg(long, value_parser = parse_margin)]
+    box_margin: Option<Margin>,
+}
+
+/// A box-gate margin on the command line: metres, or `off`.
+#[derive(Clone, Copy, Debug)]
+struct Margin(Option<f32>);
+
+fn parse_margin(s: &str) -> Result<Margin, String> {
+    if s == "off" {
+        return Ok(Margin(None));
+    }
+    match s.parse::<f32>() {
+        Ok(m) if m.is_finite() && m >= 0.0 => Ok(Margin(Some(m))),
+        _ => Err(format!("a margin is metres ≥ 0 or `off`, got {s:?}")),
+    }
 }
 
 #[derive(clap::Args)]
@@ -79,6 +98,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         dbscan_min_points: args.dbscan_min_points,
         k_nearest: args.k_nearest,
         nms_iou_threshold: args.nms_iou,
+        thing_box_margin: args.box_margin.map(|m| m.0),
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(
@@ -135,6 +155,10 @@ pub struct TuneArgs {
     /// the tuned weights' config (default: the weights' own k).
     #[arg(long)]
     k_nearest: Option<usize>,
+    /// The box gate (as for `osis predict`), while tuning and in the tuned weights' config
+    /// (default: the weights' own).
+    #[arg(long, value_parser = parse_margin)]
+    box_margin: Option<Margin>,
 }
 
 pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
@@ -146,13 +170,18 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         .map(Dataset::open)
         .collect::<osis::Result<Vec<_>>>()?;
     let work = std::env::temp_dir().join(format!("osis-tune-{}", std::process::id()));
+    let fixed = Overrides {
+        k_nearest: args.k_nearest,
+        thing_box_margin: args.box_margin.map(|m| m.0),
+        ..Overrides::default()
+    };
     let report = osis_eval::tune::tune_thresholds(
         model,
         &datasets,
         &args.grid,
         args.min_points,
         args.range,
-        args.k_nearest,
+        &fixed,
         &work,
     );
     // The predictions are scratch; they go whatever the outcome.
@@ -183,8 +212,12 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         println!("{c}: τ = {t} ({n} instances)");
     }
     println!("k nearest thing anchors per point: {}", report.k_nearest);
+    match report.thing_box_margin {
+        Some(m) => println!("box gate: anchors' boxes grown by {m} m"),
+        None => println!("box gate: off"),
+    }
+    weights.config.inference = fixed.apply(weights.config.inference.clone());
     weights.config.inference.class_score_thresholds = report.picked.clone();
-    weights.config.inference.k_nearest = report.k_nearest;
     weights.config.validate()?;
     let record = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),

@@ -219,6 +219,8 @@ pub struct Overrides {
     pub k_nearest: Option<usize>,
     /// The rotated-box IoU above which NMS drops the lower-scored of two anchors.
     pub nms_iou_threshold: Option<f32>,
+    /// The box gate's margin (Some(None): no gate).
+    pub thing_box_margin: Option<Option<f32>>,
 }
 
 impl Overrides {
@@ -238,6 +240,9 @@ impl Overrides {
         }
         if let Some(iou) = self.nms_iou_threshold {
             inf.nms_iou_threshold = iou;
+        }
+        if let Some(m) = self.thing_box_margin {
+            inf.thing_box_margin = m;
         }
         inf
     }
@@ -478,6 +483,7 @@ mod tests {
                 kept.dbscan_min_points,
                 kept.k_nearest,
                 kept.nms_iou_threshold,
+                kept.thing_box_margin,
                 &kept.class_score_thresholds
             ),
             (
@@ -485,6 +491,7 @@ mod tests {
                 base.dbscan_min_points,
                 base.k_nearest,
                 base.nms_iou_threshold,
+                base.thing_box_margin,
                 &base.class_score_thresholds
             )
         );
@@ -494,6 +501,7 @@ mod tests {
             dbscan_min_points: Some(9),
             k_nearest: Some(2),
             nms_iou_threshold: Some(0.3),
+            thing_box_margin: Some(Some(0.5)),
         };
         let inf = o.apply(base.clone());
         assert_eq!(
@@ -502,10 +510,17 @@ mod tests {
                 inf.dbscan_eps,
                 inf.dbscan_min_points,
                 inf.k_nearest,
-                inf.nms_iou_threshold
+                inf.nms_iou_threshold,
+                inf.thing_box_margin
             ),
-            (0.7, 0.3, 9, 2, 0.3)
+            (0.7, 0.3, 9, 2, 0.3, Some(0.5))
         );
+        // The gate can be switched off as well as on.
+        let off = Overrides {
+            thing_box_margin: Some(None),
+            ..Overrides::default()
+        };
+        assert_eq!(off.apply(inf.clone()).thing_box_margin, None);
         // One τ for all replaces the per-class ones; the rest stays.
         assert!(inf.class_score_thresholds.is_empty());
         assert_eq!(inf.beta, base.beta);
@@ -531,6 +546,13 @@ mod tests {
                     ..Overrides::default()
                 },
                 "nms_iou_threshold",
+            ),
+            (
+                Overrides {
+                    thing_box_margin: Some(Some(f32::NAN)),
+                    ..Overrides::default()
+                },
+                "thing_box_margin",
             ),
         ] {
             let e = bad.apply(base.clone()).validate().unwrap_err().to_string();

@@ -32,6 +32,8 @@ pub struct TuneReport {
     pub picked: Vec<f32>,
     /// How many of the nearest thing anchors each point was scored against.
     pub k_nearest: usize,
+    /// The box gate's margin while tuning (None: no gate).
+    pub thing_box_margin: Option<f32>,
 }
 
 /// f32s as their shortest decimal forms (0.9995, not 0.9994999766349792).
@@ -48,8 +50,8 @@ fn shortest<S: serde::Serializer>(v: &[f32], s: S) -> std::result::Result<S::Ok,
     seq.end()
 }
 
-/// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`), each point
-/// scored against its `k_nearest` nearest thing anchors (None: the model's k). Each class
+/// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`), with the
+/// settings of `fixed` over the model's (its τ, if any, is replaced by the grid's). Each class
 /// takes its best PQ on the grid (the higher τ on a tie); a class absent from every split
 /// keeps the model's τ.
 pub fn tune_thresholds(
@@ -58,7 +60,7 @@ pub fn tune_thresholds(
     grid: &[f32],
     min_points: u64,
     range: Option<f32>,
-    k_nearest: Option<usize>,
+    fixed: &Overrides,
     work: &Path,
 ) -> Result<TuneReport> {
     if grid.is_empty() || grid.iter().any(|t| !(0.0..=1.0).contains(t)) {
@@ -72,6 +74,7 @@ pub fn tune_thresholds(
         ));
     }
     let cfg = model.config().clone();
+    let tuned = fixed.apply(cfg.inference.clone());
     let things: Vec<_> = cfg
         .classes
         .iter()
@@ -85,8 +88,7 @@ pub fn tune_thresholds(
             let out = work.join(format!("tau{g}-split{d}"));
             let overrides = Overrides {
                 score_threshold: Some(tau),
-                k_nearest,
-                ..Overrides::default()
+                ..*fixed
             };
             predict(
                 ds,
@@ -133,6 +135,7 @@ pub fn tune_thresholds(
         pq,
         instances,
         picked,
-        k_nearest: k_nearest.unwrap_or(cfg.inference.k_nearest),
+        k_nearest: tuned.k_nearest,
+        thing_box_margin: tuned.thing_box_margin,
     })
 }
