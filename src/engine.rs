@@ -279,9 +279,13 @@ impl Session {
 
     /// Segment the newest sweep using the whole history.
     pub fn segment(&mut self) -> Result<Segmentation> {
+        // The whole frame runs on a worker of the pool (the session's own, or the shared one,
+        // which `rayon::scope` enters from outside): each parallel step then starts on the
+        // thread already running, instead of waking the workers from the caller's thread, and
+        // callers segmenting side by side wait rather than run serial steps beside the workers.
         match self.pool.clone() {
             Some(pool) => pool.install(|| self.segment_here()),
-            None => self.segment_here(),
+            None => rayon::scope(|_| self.segment_here()),
         }
     }
 
