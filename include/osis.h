@@ -156,10 +156,16 @@ typedef struct {
    * Threads of the engine's own for `osis_segment` (≥ 1). Negative or 0: the process-wide
    * pool (one thread per core, or `RAYON_NUM_THREADS`), shared by every engine without a
    * pool of its own, so that engines segmenting in parallel do not oversubscribe the cores.
-   * The last field so far: a struct from an older header, which ends before it, is still
-   * accepted (threads then take the default).
    */
   int32_t threads;
+  /**
+   * The box gate (not in the paper): a point competes only with those of its k nearest thing
+   * anchors whose BEV box, grown by this margin (m, ≥ 0) on every side, holds it.
+   * `INFINITY`: no gate, as in the paper. Negative: the model's setting.
+   * The last field so far: a struct from an older header, which ends before a field, is
+   * still accepted (the fields it lacks take their defaults).
+   */
+  float thing_box_margin;
 } osis_options;
 
 /**

@@ -37,9 +37,13 @@ pub struct osis_options {
     /// Threads of the engine's own for `osis_segment` (≥ 1). Negative or 0: the process-wide
     /// pool (one thread per core, or `RAYON_NUM_THREADS`), shared by every engine without a
     /// pool of its own, so that engines segmenting in parallel do not oversubscribe the cores.
-    /// The last field so far: a struct from an older header, which ends before it, is still
-    /// accepted (threads then take the default).
     pub threads: i32,
+    /// The box gate (not in the paper): a point competes only with those of its k nearest thing
+    /// anchors whose BEV box, grown by this margin (m, ≥ 0) on every side, holds it.
+    /// `INFINITY`: no gate, as in the paper. Negative: the model's setting.
+    /// The last field so far: a struct from an older header, which ends before a field, is
+    /// still accepted (the fields it lacks take their defaults).
+    pub thing_box_margin: f32,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -90,6 +94,7 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     dbscan_min_points: -1,
     min_unknown_points: -1,
     threads: -1,
+    thing_box_margin: -1.0,
 };
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
@@ -171,6 +176,9 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     }
     if let Some(v) = count(o.min_unknown_points, "min_unknown_points", 0)? {
         inf.min_unknown_points = v;
+    }
+    if let Some(v) = real(o.thing_box_margin) {
+        inf.thing_box_margin = (v != f32::INFINITY).then_some(v);
     }
     inf.validate().map_err(|e| {
         Error::InvalidArgument(format!(
@@ -554,10 +562,10 @@ mod tests {
 
     #[test]
     fn option_values_are_checked_by_name() {
-        let m = Model::from_weights(
-            &crate::weights::Weights::random(&crate::config::ModelConfig::tiny(), 1).unwrap(),
-        )
-        .unwrap();
+        // A model with a box gate of its own, so that "the model's setting" is told from "off".
+        let mut cfg = crate::config::ModelConfig::tiny();
+        cfg.inference.thing_box_margin = Some(0.25);
+        let m = Model::from_weights(&crate::weights::Weights::random(&cfg, 1).unwrap()).unwrap();
         let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
         unsafe { osis_options_default(o.as_mut_ptr()) };
         let mut o = unsafe { o.assume_init() };
@@ -586,6 +594,21 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("threads"));
+        o.threads = 3;
+        // The box gate: a margin, off (∞), or the model's (negative); NaN is refused by name.
+        for (v, want) in [(0.5, Some(0.5)), (f32::INFINITY, None), (-1.0, Some(0.25))] {
+            o.thing_box_margin = v;
+            assert_eq!(
+                apply_options(&m, &o).unwrap().inference.thing_box_margin,
+                want,
+                "{v}"
+            );
+        }
+        o.thing_box_margin = f32::NAN;
+        assert!(apply_options(&m, &o)
+            .unwrap_err()
+            .to_string()
+            .contains("thing_box_margin"));
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();
