@@ -116,6 +116,8 @@ pub struct Dbscan {
     cell_start: Vec<u32>,
     /// Per cell: where its neighbours are.
     runs: Vec<Runs>,
+    /// Where packed cells' columns fit a dense table (see [`ColumnTable`]), its buffers.
+    columns: ColumnTable,
     /// Per cell: its first core's sorted position (or [`NO_CORE`]), and whether all its cores
     /// are one component.
     cell_state: Vec<(u32, bool)>,
@@ -272,11 +274,15 @@ impl Dbscan {
     /// For every cell, the (at most (2·REACH + 1)²) runs of sorted cells that hold every point
     /// of the (2·REACH + 1)³ cells around it.
     fn find_runs(&mut self) {
-        self.runs.clear();
-        self.runs.resize(self.cell_start.len() - 1, Runs::default());
+        // Each cell's runs are written from scratch below, so the last frame's are not cleared.
+        resize_with(&mut self.runs, self.cell_start.len() - 1, Runs::default);
         match &self.cells {
             Cells::Packed { keys, shifts } => {
                 let shifts = *shifts;
+                if self.columns.build(keys, shifts) {
+                    self.columns.find_runs(keys, shifts, &mut self.runs);
+                    return;
+                }
                 // Inside the fields (see `sort`), moving by d is adding d's fields, modulo
                 // 2^64 for negative ones.
                 find_runs(keys, &mut self.runs, |&key, d| {
@@ -701,13 +707,10 @@ fn find_runs<K: Copy + Ord + Send + Sync>(
     out.par_chunks_mut(CHUNK)
         .zip(cells.par_chunks(CHUNK))
         .for_each(|(out, chunk)| {
-            // The point's own column first: core counting usually stops inside it.
-            let columns = std::iter::once((0, 0)).chain(
-                (-r..=r)
-                    .flat_map(|dx| (-r..=r).map(move |dy| (dx, dy)))
-                    .filter(|&d| d != (0, 0)),
-            );
-            for (dx, dy) in columns {
+            for o in out.iter_mut() {
+                o.len = 0;
+            }
+            for (dx, dy) in column_offsets() {
                 let lo0 = moved(&chunk[0], [dx, dy, -r]);
                 let mut a = cells.partition_point(|k| *k < lo0);
                 let mut b = a;
@@ -727,6 +730,17 @@ fn find_runs<K: Copy + Ord + Send + Sync>(
                 }
             }
         });
+}
+
+/// The (x, y) offsets of a cell's neighbour columns, in the order their runs are stored: the
+/// cell's own column first (core counting usually stops inside it).
+fn column_offsets() -> impl Iterator<Item = (i64, i64)> {
+    let r = REACH as i64;
+    std::iter::once((0, 0)).chain(
+        (-r..=r)
+            .flat_map(move |dx| (-r..=r).map(move |dy| (dx, dy)))
+            .filter(|&d| d != (0, 0)),
+    )
 }
 
 /// Sort (key, index) pairs by the low `bits` bits of the key, stably (least significant digit
@@ -786,6 +800,104 @@ fn grid_axes(features: &[f32], dim: usize) -> Vec<usize> {
 /// grid axis. With 2, the (5 eps / 2)³ searched hold 58 % of the points that 3 eps-sized cells
 /// per axis hold.
 const REACH: usize = 2;
+
+/// The packed cells' columns (cells with the same first two fields) in a dense table, when
+/// the fields' ranges are small enough: per (x, y) field pair the column's number, and per
+/// column where its cells start. A cell's neighbour run in a column is then a look-up and a
+/// count over the column's few cells, without a branch, where [`find_runs`] sweeps the sorted
+/// keys.
+#[derive(Debug, Default)]
+struct ColumnTable {
+    /// Per x field, per y field: the column's number; an empty place holds the number one
+    /// past the last column, which has no cells.
+    table: Vec<u32>,
+    /// Per column and the empty one after them: its first cell; one extra entry closes it.
+    start: Vec<u32>,
+    y_len: usize,
+}
+
+/// The most entries [`ColumnTable::table`] may have (4 MiB).
+const MAX_COLUMN_TABLE: usize = 1 << 20;
+
+/// The three fields of a packed cell key (see `Dbscan::sort`): shifts[0] and shifts[1] are
+/// where the first and second start, the third fills the bits below.
+fn fields(key: u64, shifts: [u32; 3]) -> [usize; 3] {
+    let below = |bits: u32| (1u64 << bits) - 1;
+    [
+        (key >> shifts[0]) as usize,
+        ((key >> shifts[1]) & below(shifts[0] - shifts[1])) as usize,
+        (key & below(shifts[1])) as usize,
+    ]
+}
+
+impl ColumnTable {
+    /// Fill the table for `keys` (sorted, packed with `shifts`); false, and the table left
+    /// empty, where the fields' ranges make it too large.
+    fn build(&mut self, keys: &[u64], shifts: [u32; 3]) -> bool {
+        let Some(&last) = keys.last() else {
+            return false;
+        };
+        // Every neighbour's field is at most REACH above a cell's (and never below 0: a
+        // field holds c − lo + REACH).
+        let x_len = fields(last, shifts)[0] + REACH + 1;
+        let y_len = keys
+            .iter()
+            .map(|&k| fields(k, shifts)[1])
+            .max()
+            .unwrap_or(0)
+            + REACH
+            + 1;
+        self.table.clear();
+        self.start.clear();
+        if x_len.saturating_mul(y_len) > MAX_COLUMN_TABLE {
+            return false;
+        }
+        let columns = 1 + keys
+            .windows(2)
+            .filter(|w| w[0] >> shifts[1] != w[1] >> shifts[1])
+            .count();
+        self.table.resize(x_len * y_len, columns as u32);
+        for (i, &k) in keys.iter().enumerate() {
+            if i == 0 || k >> shifts[1] != keys[i - 1] >> shifts[1] {
+                let [x, y, _] = fields(k, shifts);
+                self.table[x * y_len + y] = self.start.len() as u32;
+                self.start.push(i as u32);
+            }
+        }
+        // The empty column: it starts and ends where the cells end.
+        self.start.extend([keys.len() as u32; 2]);
+        self.y_len = y_len;
+        true
+    }
+
+    /// [`find_runs`] by look-ups in the table: the same runs in the same order.
+    fn find_runs(&self, keys: &[u64], shifts: [u32; 3], out: &mut [Runs]) {
+        let columns: Vec<(i64, i64)> = column_offsets().collect();
+        out.par_chunks_mut(512)
+            .zip(keys.par_chunks(512))
+            .for_each(|(out, chunk)| {
+                for (o, &k) in out.iter_mut().zip(chunk) {
+                    let [x, y, z] = fields(k, shifts);
+                    o.len = 0;
+                    for &(dx, dy) in &columns {
+                        let (cx, cy) = ((x as i64 + dx) as usize, (y as i64 + dy) as usize);
+                        let c = self.table[cx * self.y_len + cy] as usize;
+                        // The column's cells within REACH of z, counted; the run is stored
+                        // in any case and kept when it is not empty.
+                        let (first, end) = (self.start[c], self.start[c + 1]);
+                        let (mut a, mut b) = (first, first);
+                        for &key in &keys[first as usize..end as usize] {
+                            let zk = fields(key, shifts)[2];
+                            a += u32::from(zk + REACH < z);
+                            b += u32::from(zk <= z + REACH);
+                        }
+                        o.runs[o.len as usize] = (a, b);
+                        o.len += u8::from(a < b);
+                    }
+                }
+            });
+    }
+}
 
 /// Up to (2·REACH + 1)² runs `[first, end)` of sorted cells, each contiguous in sorted order.
 #[derive(Clone, Copy, Debug)]
@@ -903,25 +1015,32 @@ mod tests {
         let mut seed = 42;
         let mut reused = Dbscan::default();
         reused.run(&[5.0; 90], 3, 0.5, 2).unwrap();
-        for (dim, n, eps, minp) in [
-            (2, 400, 0.06, 4),
-            (3, 600, 0.1, 5),
-            (11, 300, 0.5, 3),
-            (1, 200, 0.01, 2),
-            (3, 3000, 0.03, 5),
-            (5, 1500, 0.08, 4),
+        for (dim, n, eps, minp, far) in [
+            (2, 400, 0.06, 4, false),
+            (3, 600, 0.1, 5, false),
+            (11, 300, 0.5, 3, false),
+            (1, 200, 0.01, 2, false),
+            (3, 3000, 0.03, 5, false),
+            (5, 1500, 0.08, 4, false),
+            (3, 3000, 0.03, 5, true),
         ] {
-            // Blobs plus uniform noise, so that core, border and noise points all occur.
+            // Blobs plus uniform noise, so that core, border and noise points all occur; with
+            // `far`, one blob 300 away on two axes, too far for the dense column table.
             let mut f = Vec::with_capacity(n * dim);
             for i in 0..n {
                 let centre = (i % 5) as f32 * 0.2;
-                for _ in 0..dim {
+                for k in 0..dim {
                     let v = if i % 4 == 0 {
                         lcg(&mut seed)
                     } else {
                         centre + 0.05 * lcg(&mut seed)
                     };
-                    f.push(v);
+                    let shift = if far && i % 5 == 1 && k < 2 {
+                        300.0
+                    } else {
+                        0.0
+                    };
+                    f.push(v + shift);
                 }
             }
             let got = dbscan(&f, dim, eps, minp).unwrap();
@@ -937,6 +1056,46 @@ mod tests {
                 got.contains(&NOISE) && got.iter().any(|&l| l > 0),
                 "dim {dim}: degenerate case"
             );
+            // Both ways to the neighbour runs are taken.
+            assert_eq!(reused.columns.table.is_empty(), far, "dim {dim}");
+        }
+    }
+
+    #[test]
+    fn a_pair_two_cells_apart_on_any_grid_axis_is_found() {
+        // Cells are eps / 2 wide: a pair 0.99 eps apart from 0.24 eps to 1.23 eps lies in cells
+        // 0 and 2 of that axis. Six spread points (noise) give the three axes different spreads,
+        // so that the pair's axis is each of the key's three fields in turn; at the larger eps
+        // the columns fit the dense table, at the smaller they do not.
+        for eps in [0.5f32, 0.01] {
+            for axis in 0..3 {
+                let mut f = Vec::new();
+                for (k, v) in [
+                    (0, 10.0),
+                    (0, -10.0),
+                    (1, 6.0),
+                    (1, -6.0),
+                    (2, 3.0),
+                    (2, -3.0),
+                ] {
+                    let mut p = [0f32; 3];
+                    p[k] = v;
+                    f.extend(p);
+                }
+                let mut p = [0.1 * eps; 3];
+                p[axis] = 0.24 * eps;
+                f.extend(p);
+                p[axis] = 1.23 * eps;
+                f.extend(p);
+                let mut d = Dbscan::default();
+                let got = d.run(&f, 3, eps, 2).unwrap();
+                assert_eq!(
+                    got,
+                    &[-1, -1, -1, -1, -1, -1, 0, 0],
+                    "eps {eps}, axis {axis}"
+                );
+                assert_eq!(d.columns.table.is_empty(), eps < 0.1, "eps {eps}");
+            }
         }
     }
 
