@@ -808,10 +808,10 @@ const REACH: usize = 2;
 /// keys.
 #[derive(Debug, Default)]
 struct ColumnTable {
-    /// Per x field, per y field: the column's number; an empty place holds the number one
-    /// past the last column, which has no cells.
+    /// Per x field, per y field: the column's number; an empty place holds 0, the number of
+    /// a column without cells.
     table: Vec<u32>,
-    /// Per column and the empty one after them: its first cell; one extra entry closes it.
+    /// Per column, the empty one first: its first cell; one extra entry closes the last.
     start: Vec<u32>,
     y_len: usize,
 }
@@ -852,11 +852,9 @@ impl ColumnTable {
         if x_len.saturating_mul(y_len) > MAX_COLUMN_TABLE {
             return false;
         }
-        let columns = 1 + keys
-            .windows(2)
-            .filter(|w| w[0] >> shifts[1] != w[1] >> shifts[1])
-            .count();
-        self.table.resize(x_len * y_len, columns as u32);
+        self.table.resize(x_len * y_len, 0);
+        // Column 0 is [0, 0): it ends where the first real one starts.
+        self.start.push(0);
         for (i, &k) in keys.iter().enumerate() {
             if i == 0 || k >> shifts[1] != keys[i - 1] >> shifts[1] {
                 let [x, y, _] = fields(k, shifts);
@@ -864,8 +862,7 @@ impl ColumnTable {
                 self.start.push(i as u32);
             }
         }
-        // The empty column: it starts and ends where the cells end.
-        self.start.extend([keys.len() as u32; 2]);
+        self.start.push(keys.len() as u32);
         self.y_len = y_len;
         true
     }
