@@ -50,7 +50,8 @@ pub struct PredictArgs {
     box_margin: Option<Margin>,
 }
 
-/// A box-gate margin on the command line: metres, or `off`.
+/// A box-gate margin on the command line: metres, or `off` (its range is checked with the
+/// rest of the inference settings).
 #[derive(Clone, Copy, Debug)]
 struct Margin(Option<f32>);
 
@@ -58,10 +59,9 @@ fn parse_margin(s: &str) -> Result<Margin, String> {
     if s == "off" {
         return Ok(Margin(None));
     }
-    match s.parse::<f32>() {
-        Ok(m) if m.is_finite() && m >= 0.0 => Ok(Margin(Some(m))),
-        _ => Err(format!("a margin is metres ≥ 0 or `off`, got {s:?}")),
-    }
+    s.parse::<f32>()
+        .map(|m| Margin(Some(m)))
+        .map_err(|_| format!("a margin is metres or `off`, got {s:?}"))
 }
 
 #[derive(clap::Args)]
