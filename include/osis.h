@@ -161,11 +161,12 @@ typedef struct {
   /**
    * The box gate (not in the paper): a point competes only with those of its k nearest thing
    * anchors whose BEV box, grown by this margin (m, ≥ 0) on every side, holds it.
-   * `INFINITY`: no gate, as in the paper. Negative: the model's setting.
+   * `INFINITY`: no gate, as in the paper. Negative: the model's setting. A double, so that
+   * the struct grew past the previous one's tail padding: `struct_size` tells them apart.
    * The last field so far: a struct from an older header, which ends before a field, is
    * still accepted (the fields it lacks take their defaults).
    */
-  float thing_box_margin;
+  double thing_box_margin;
 } osis_options;
 
 /**

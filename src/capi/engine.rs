@@ -40,10 +40,11 @@ pub struct osis_options {
     pub threads: i32,
     /// The box gate (not in the paper): a point competes only with those of its k nearest thing
     /// anchors whose BEV box, grown by this margin (m, ≥ 0) on every side, holds it.
-    /// `INFINITY`: no gate, as in the paper. Negative: the model's setting.
+    /// `INFINITY`: no gate, as in the paper. Negative: the model's setting. A double, so that
+    /// the struct grew past the previous one's tail padding: `struct_size` tells them apart.
     /// The last field so far: a struct from an older header, which ends before a field, is
     /// still accepted (the fields it lacks take their defaults).
-    pub thing_box_margin: f32,
+    pub thing_box_margin: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -96,6 +97,10 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     threads: -1,
     thing_box_margin: -1.0,
 };
+
+/// Size of the options struct before `thing_box_margin` (the one with `threads` last).
+#[cfg(test)]
+const OPTIONS_V0_2_SIZE: usize = std::mem::offset_of!(osis_options, thing_box_margin);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -177,8 +182,10 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     if let Some(v) = count(o.min_unknown_points, "min_unknown_points", 0)? {
         inf.min_unknown_points = v;
     }
-    if let Some(v) = real(o.thing_box_margin) {
-        inf.thing_box_margin = (v != f32::INFINITY).then_some(v);
+    // As `real`, in double precision; a margin too large for a float is refused as infinite.
+    let v = o.thing_box_margin;
+    if v.is_nan() || v >= 0.0 {
+        inf.thing_box_margin = (v != f64::INFINITY).then_some(v as f32);
     }
     inf.validate().map_err(|e| {
         Error::InvalidArgument(format!(
@@ -596,7 +603,7 @@ mod tests {
             .contains("threads"));
         o.threads = 3;
         // The box gate: a margin, off (∞), or the model's (negative); NaN is refused by name.
-        for (v, want) in [(0.5, Some(0.5)), (f32::INFINITY, None), (-1.0, Some(0.25))] {
+        for (v, want) in [(0.5, Some(0.5)), (f64::INFINITY, None), (-1.0, Some(0.25))] {
             o.thing_box_margin = v;
             assert_eq!(
                 apply_options(&m, &o).unwrap().inference.thing_box_margin,
@@ -604,11 +611,22 @@ mod tests {
                 "{v}"
             );
         }
-        o.thing_box_margin = f32::NAN;
-        assert!(apply_options(&m, &o)
-            .unwrap_err()
-            .to_string()
-            .contains("thing_box_margin"));
+        for bad in [f64::NAN, 1e300] {
+            o.thing_box_margin = bad;
+            assert!(apply_options(&m, &o)
+                .unwrap_err()
+                .to_string()
+                .contains("thing_box_margin"));
+        }
+        // The struct before the gate, which ended in 4 bytes of padding where the margin's
+        // float would have gone: its size is not this one's, and the gate is the model's.
+        assert!(OPTIONS_V0_2_SIZE < std::mem::size_of::<osis_options>());
+        o.struct_size = OPTIONS_V0_2_SIZE;
+        assert_eq!(
+            apply_options(&m, &o).unwrap().inference.thing_box_margin,
+            Some(0.25)
+        );
+        o.struct_size = std::mem::size_of::<osis_options>();
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();

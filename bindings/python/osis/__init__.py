@@ -56,7 +56,7 @@ class _Options(ctypes.Structure):
         ("dbscan_min_points", ctypes.c_int32),
         ("min_unknown_points", ctypes.c_int32),
         ("threads", ctypes.c_int32),
-        ("thing_box_margin", ctypes.c_float),
+        ("thing_box_margin", ctypes.c_double),
     ]
 
 
