@@ -100,7 +100,7 @@ impl GrownBox {
     fn holds(&self, p: &[f32; 3]) -> bool {
         let (dx, dy) = (p[0] - self.center[0], p[1] - self.center[1]);
         let [c, s] = self.cos_sin;
-        (dx * c + dy * s).abs() <= self.half[0] && (dy * c - dx * s).abs() <= self.half[1]
+        ((dx * c + dy * s).abs() <= self.half[0]) & ((dy * c - dx * s).abs() <= self.half[1])
     }
 }
 
@@ -599,11 +599,19 @@ pub fn associate(
     assert_eq!(embeddings.len(), points.len() * dim);
     assert_eq!(things.centers.len(), things.prototypes.len());
     let n_things = things.prototypes.len();
+    // With a gate, the grown boxes, then one that holds nothing for the competitor that never
+    // wins (so that a row of competitors is gated without a test for it).
     let boxes: Option<Vec<GrownBox>> = things.gate.map(|g| {
         assert_eq!(g.anchors.len(), n_things);
+        let nothing = GrownBox {
+            center: [0.0; 2],
+            cos_sin: [1.0, 0.0],
+            half: [-1.0; 2],
+        };
         g.anchors
             .iter()
             .map(|a| GrownBox::new(a, g.margin))
+            .chain([nothing])
             .collect()
     });
     let k = k_nearest.max(1);
@@ -663,18 +671,24 @@ pub fn associate(
             rows.resize(n_rows * CHUNK, f32::NEG_INFINITY);
             sets.clear();
             sets.resize(first_stuff * CHUNK, n_things as u32);
-            // Each point's k nearest anchors; one whose box does not hold it (with a gate)
-            // becomes the competitor that never wins.
+            // Each point's k nearest anchors.
             for (i, p) in pts.iter().enumerate() {
                 let chosen: &[u32] = match &candidates {
                     Some(c) => c.nearest(p, things.centers, k, near, buf),
                     None => &all,
                 };
                 for (r, &t) in chosen.iter().enumerate() {
-                    sets[r * CHUNK + i] = match &boxes {
-                        Some(b) if !b[t as usize].holds(p) => n_things as u32,
-                        _ => t,
-                    };
+                    sets[r * CHUNK + i] = t;
+                }
+            }
+            // With a gate, an anchor whose box does not hold the point becomes the competitor
+            // that never wins: one pass per row, without a branch.
+            if let Some(b) = &boxes {
+                for row in sets.chunks_exact_mut(CHUNK) {
+                    for (t, p) in row.iter_mut().zip(pts) {
+                        let keep = b[*t as usize].holds(p);
+                        *t = if keep { *t } else { n_things as u32 };
+                    }
                 }
             }
             // Scores and the argmax: 8 points at a time where the CPU has AVX2, point by
