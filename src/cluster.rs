@@ -702,10 +702,9 @@ fn find_runs<K: Copy + Ord + Send + Sync>(
     out: &mut [Runs],
     moved: impl Fn(&K, [i64; 3]) -> K + Sync,
 ) {
-    const CHUNK: usize = 512;
     let r = REACH as i64;
-    out.par_chunks_mut(CHUNK)
-        .zip(cells.par_chunks(CHUNK))
+    out.par_chunks_mut(RUNS_CHUNK)
+        .zip(cells.par_chunks(RUNS_CHUNK))
         .for_each(|(out, chunk)| {
             for o in out.iter_mut() {
                 o.len = 0;
@@ -731,6 +730,9 @@ fn find_runs<K: Copy + Ord + Send + Sync>(
             }
         });
 }
+
+/// Cells per task when their neighbour runs are found (either way).
+const RUNS_CHUNK: usize = 512;
 
 /// The (x, y) offsets of a cell's neighbour columns, in the order their runs are stored: the
 /// cell's own column first (core counting usually stops inside it).
@@ -870,8 +872,8 @@ impl ColumnTable {
     /// [`find_runs`] by look-ups in the table: the same runs in the same order.
     fn find_runs(&self, keys: &[u64], shifts: [u32; 3], out: &mut [Runs]) {
         let columns: Vec<(i64, i64)> = column_offsets().collect();
-        out.par_chunks_mut(512)
-            .zip(keys.par_chunks(512))
+        out.par_chunks_mut(RUNS_CHUNK)
+            .zip(keys.par_chunks(RUNS_CHUNK))
             .for_each(|(out, chunk)| {
                 for (o, &k) in out.iter_mut().zip(chunk) {
                     let [x, y, z] = fields(k, shifts);
