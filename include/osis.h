@@ -163,10 +163,18 @@ typedef struct {
    * anchors whose BEV box, grown by this margin (m, ≥ 0) on every side, holds it.
    * `INFINITY`: no gate, as in the paper. Negative: the model's setting. A double, so that
    * the struct grew past the previous one's tail padding: `struct_size` tells them apart.
-   * The last field so far: a struct from an older header, which ends before a field, is
-   * still accepted (the fields it lacks take their defaults).
    */
   double thing_box_margin;
+  /**
+   * The ground gate (not in the paper): a point the association puts on one of the model's
+   * ground classes (its config's `ground_gate.classes`) but that lies more than this height
+   * (m, ≥ 0) above the lowest such point of its 2 m ground cell competes again without
+   * them. `INFINITY`: no gate, as in the paper. Negative: the model's setting. A height on
+   * a model without a ground gate is refused (the classes are the model's to name). The
+   * last field so far: a struct from an older header, which ends before a field, is still
+   * accepted (the fields it lacks take their defaults).
+   */
+  double ground_height;
 } osis_options;
 
 /**

@@ -9,6 +9,7 @@ use std::num::NonZero;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
+use crate::config::GROUND_CELL;
 use crate::decode::{Anchor, Prototype};
 use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
@@ -584,7 +585,9 @@ unsafe fn scores_avx2(
 
 /// Associate every point (with embedding `embeddings[i*F..(i+1)*F]`) to a prototype or U,
 /// into `out` (one per point). A point competes against its k nearest thing anchors (ties to
-/// the lower index; with a gate, those whose grown box holds it), every stuff prototype and U.
+/// the lower index; with a box gate, those whose grown box holds it), every stuff prototype
+/// and U; with a ground check, a point put on a ground class high above its ground then
+/// competes again without the ground classes (see [`GroundCheck`]).
 #[allow(clippy::too_many_arguments)]
 pub fn associate(
     points: &[[f32; 3]],
@@ -594,10 +597,54 @@ pub fn associate(
     stuff: &[Prototype],
     unknown_score: f32,
     k_nearest: usize,
+    ground: Option<&GroundCheck>,
     out: &mut Vec<Association>,
 ) {
     assert_eq!(embeddings.len(), points.len() * dim);
     assert_eq!(things.centers.len(), things.prototypes.len());
+    let k = k_nearest.max(1);
+    // With no more prototypes than k, every point sees all of them: no search needed.
+    let candidates = (things.prototypes.len() > k && !points.is_empty())
+        .then(|| Candidates::new(points, things.centers, k));
+    let step = Step {
+        dim,
+        things,
+        k,
+        unknown_score,
+        candidates: candidates.as_ref(),
+    };
+    one_pass(&step, points, embeddings, stuff, out);
+    if let Some(check) = ground {
+        gate_ground(&step, points, embeddings, stuff, check, out);
+    }
+}
+
+/// What an association pass shares with the next: the thing side, k, U, and the k-nearest
+/// look-up built over all of the frame's points (so that it serves any subset of them).
+struct Step<'a> {
+    dim: usize,
+    things: &'a ThingSet<'a>,
+    k: usize,
+    unknown_score: f32,
+    candidates: Option<&'a Candidates>,
+}
+
+/// One association pass: `points` (inside the bounds the look-up was built over) against the
+/// things, the `stuff` prototypes and U, into `out`.
+fn one_pass(
+    step: &Step,
+    points: &[[f32; 3]],
+    embeddings: &[f32],
+    stuff: &[Prototype],
+    out: &mut Vec<Association>,
+) {
+    let Step {
+        dim,
+        things,
+        k,
+        unknown_score,
+        candidates,
+    } = *step;
     let n_things = things.prototypes.len();
     // With a gate, the grown boxes, then one that holds nothing for the competitor that never
     // wins (so that a row of competitors is gated without a test for it).
@@ -614,10 +661,6 @@ pub fn associate(
             .chain([nothing])
             .collect()
     });
-    let k = k_nearest.max(1);
-    // With no more prototypes than k, every point sees all of them: no search needed.
-    let candidates =
-        (n_things > k && !points.is_empty()).then(|| Candidates::new(points, things.centers, k));
     // The scorers and means side by side, so that scoring a point reads one array; the things'
     // end with one that never wins (score −∞, or NaN for a non-finite embedding), for the
     // competitors a point does not have.
@@ -673,7 +716,7 @@ pub fn associate(
             sets.resize(first_stuff * CHUNK, n_things as u32);
             // Each point's k nearest anchors.
             for (i, p) in pts.iter().enumerate() {
-                let chosen: &[u32] = match &candidates {
+                let chosen: &[u32] = match candidates {
                     Some(c) => c.nearest(p, things.centers, k, near, buf),
                     None => &all,
                 };
@@ -746,6 +789,113 @@ pub fn associate(
                 }
             }
         });
+}
+
+/// The ground gate's side of the association (not in the paper): which stuff prototypes lie on
+/// the ground, how high above it they may reach, and the region's BEV extent.
+pub struct GroundCheck<'a> {
+    /// Per stuff prototype (in class order), whether its class lies on the ground.
+    pub ground: &'a [bool],
+    /// See [`crate::config::GroundGate::max_height`].
+    pub max_height: f32,
+    /// The region's x and y ranges, which hold every point.
+    pub x: [f32; 2],
+    pub y: [f32; 2],
+}
+
+/// Points the first pass put on a ground class are checked against the ground under them:
+/// the lowest point put on a ground class within the same [`GROUND_CELL`] square. One that
+/// lies more than `max_height` above it is associated again without the ground classes (its
+/// U probability too), and goes to a thing, another stuff class or U.
+///
+/// (On the Sim4D `val` splits the points the network put on the road lay within 0.037 m of
+/// their cell's lowest in 95 % of cases, and the unknown objects' points it put there 0.12 m
+/// above it at the median: `docs/results.md`, "The ground gate".)
+fn gate_ground(
+    step: &Step,
+    points: &[[f32; 3]],
+    embeddings: &[f32],
+    stuff: &[Prototype],
+    check: &GroundCheck,
+    out: &mut [Association],
+) {
+    let dim = step.dim;
+    assert_eq!(check.ground.len(), stuff.len());
+    assert_eq!(out.len(), points.len());
+    let cells = |r: [f32; 2]| (((r[1] - r[0]) / GROUND_CELL).ceil() as usize).max(1);
+    let (nx, ny) = (cells(check.x), cells(check.y));
+    // Points lie inside the region; the clamp keeps a rounding at an edge inside the grid.
+    // (Through i32: converted to usize, the floor loop ran 1.5 times as long.)
+    let per_cell = 1.0 / GROUND_CELL;
+    let cell = |p: &[f32; 3]| {
+        let c = |v: f32, r: [f32; 2], n: usize| {
+            (((v - r[0]) * per_cell) as i32).clamp(0, n as i32 - 1) as usize
+        };
+        c(p[1], check.y, ny) * nx + c(p[0], check.x, nx)
+    };
+    let on_ground =
+        |a: &Association| matches!(a.assignment, Assignment::Stuff(s) if check.ground[s as usize]);
+    // The lowest ground point of each cell: a grid per piece of the points on the pool (one
+    // piece a thread: the points are read once, from memory), then the pieces' minima.
+    let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
+    let floor = points
+        .par_chunks(piece)
+        .zip(out.par_chunks(piece))
+        .map(|(pts, assoc)| {
+            let mut g = vec![f32::INFINITY; nx * ny];
+            for (p, a) in pts.iter().zip(assoc) {
+                if on_ground(a) {
+                    let c = cell(p);
+                    g[c] = g[c].min(p[2]);
+                }
+            }
+            g
+        })
+        .reduce(
+            || vec![f32::INFINITY; nx * ny],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x = x.min(y);
+                }
+                a
+            },
+        );
+    // The ground points high above their floor, piece by piece.
+    let high: Vec<usize> = points
+        .par_chunks(piece)
+        .zip(out.par_chunks(piece))
+        .enumerate()
+        .flat_map_iter(|(k, (pts, assoc))| {
+            let first = k * piece;
+            pts.iter()
+                .zip(assoc)
+                .enumerate()
+                .filter(|(_, (p, a))| on_ground(a) && p[2] - floor[cell(p)] > check.max_height)
+                .map(move |(i, _)| first + i)
+        })
+        .collect();
+    if high.is_empty() {
+        return;
+    }
+    let pts: Vec<[f32; 3]> = high.iter().map(|&i| points[i]).collect();
+    let emb: Vec<f32> = high
+        .iter()
+        .flat_map(|&i| &embeddings[i * dim..(i + 1) * dim])
+        .copied()
+        .collect();
+    // The stuff prototypes that stay, and their indices among all.
+    let kept: Vec<u32> = (0..stuff.len() as u32)
+        .filter(|&s| !check.ground[s as usize])
+        .collect();
+    let others: Vec<Prototype> = kept.iter().map(|&s| stuff[s as usize].clone()).collect();
+    let mut again = Vec::new();
+    one_pass(step, &pts, &emb, &others, &mut again);
+    for (&i, mut a) in high.iter().zip(again) {
+        if let Assignment::Stuff(s) = a.assignment {
+            a.assignment = Assignment::Stuff(kept[s as usize]);
+        }
+        out[i] = a;
+    }
 }
 
 #[cfg(test)]
@@ -892,7 +1042,7 @@ mod tests {
                 }),
             };
             let mut out = Vec::new();
-            associate(&points, &emb, f, &things, &stuff, -2.0, k, &mut out);
+            associate(&points, &emb, f, &things, &stuff, -2.0, k, None, &mut out);
             let (mut unknown, mut gated, mut kept) = (0, 0, 0);
             for (i, p) in points.iter().enumerate() {
                 let phi = &emb[i * f..(i + 1) * f];
@@ -1007,6 +1157,7 @@ mod tests {
                 std::slice::from_ref(&a),
                 u,
                 4,
+                None,
                 &mut r,
             );
             r
@@ -1081,10 +1232,10 @@ mod tests {
         };
         let pts = [[9.0, 0.0, 0.0]];
         let mut r = Vec::new();
-        associate(&pts, &[0.0], 1, &things, &[], -100.0, 2, &mut r);
+        associate(&pts, &[0.0], 1, &things, &[], -100.0, 2, None, &mut r);
         assert_eq!(r[0].assignment, Assignment::Thing(1));
         let mut r = Vec::new();
-        associate(&pts, &[0.0], 1, &things, &[], -100.0, 10, &mut r);
+        associate(&pts, &[0.0], 1, &things, &[], -100.0, 10, None, &mut r);
         assert_eq!(r[0].assignment, Assignment::Thing(9));
     }
 
@@ -1118,7 +1269,7 @@ mod tests {
                 }),
             };
             let mut r = Vec::new();
-            associate(&[p], &[0.0], 1, &things, stuff, -100.0, 1, &mut r);
+            associate(&[p], &[0.0], 1, &things, stuff, -100.0, 1, None, &mut r);
             r[0]
         };
         let stuff = std::slice::from_ref(&stuff);
@@ -1144,5 +1295,84 @@ mod tests {
         let out = run(beside, Some(0.0), &[]);
         assert_eq!(out.assignment, Assignment::Unknown);
         assert_eq!(out.unknown_prob, Some(1.0));
+    }
+
+    #[test]
+    fn the_ground_gate_sends_points_high_above_their_cells_ground_elsewhere() {
+        // Stuff 0 and 2 stand on their own, stuff 1 lies on the ground; U scores −2.
+        let proto = |mu: [f32; 2]| Prototype {
+            mu: mu.to_vec(),
+            log_var: 0.0,
+        };
+        let stuff = [proto([10.0, 0.0]), proto([0.0, 0.0]), proto([0.0, 3.0])];
+        let things = ThingSet {
+            centers: &[],
+            prototypes: &[],
+            gate: None,
+        };
+        // (point, embedding): the first cell's ground at z = 0; in it a point 0.5 m up with
+        // the ground's own embedding, one whose runner-up is stuff 2, and one within the
+        // height; a point alone in another cell, which is its cell's own ground.
+        let cases: [([f32; 3], [f32; 2]); 6] = [
+            ([0.5, 0.5, 0.0], [0.0, 0.0]),
+            ([1.5, 0.5, 0.0], [0.0, 0.0]),
+            ([1.0, 1.0, 0.5], [0.0, 0.0]),
+            ([1.0, 1.5, 0.5], [0.0, 1.2]),
+            ([0.5, 1.5, 0.08], [0.0, 0.0]),
+            ([5.0, 1.0, 0.5], [0.0, 0.0]),
+        ];
+        let pts: Vec<[f32; 3]> = cases.iter().map(|c| c.0).collect();
+        let emb: Vec<f32> = cases.iter().flat_map(|c| c.1).collect();
+        let mut out = Vec::new();
+        associate(&pts, &emb, 2, &things, &stuff, -2.0, 1, None, &mut out);
+        assert!(out.iter().all(|a| a.assignment == Assignment::Stuff(1)));
+        let check = GroundCheck {
+            ground: &[false, true, false],
+            max_height: 0.1,
+            x: [-4.0, 8.0],
+            y: [-4.0, 8.0],
+        };
+        associate(
+            &pts,
+            &emb,
+            2,
+            &things,
+            &stuff,
+            -2.0,
+            1,
+            Some(&check),
+            &mut out,
+        );
+        let got: Vec<Assignment> = out.iter().map(|a| a.assignment).collect();
+        use Assignment::{Stuff, Unknown};
+        assert_eq!(
+            got,
+            [Stuff(1), Stuff(1), Unknown, Stuff(2), Stuff(1), Stuff(1)]
+        );
+        // The point sent to U carries U's probability among what it competed with again.
+        let p = out[2]
+            .unknown_prob
+            .expect("an unknown point has its U probability");
+        let e = |s: f32| s.exp();
+        let want = e(-2.0) / (e(-2.0) + e(-50.0) + e(-4.5));
+        assert!((p - want).abs() < 1e-6, "{p} against {want}");
+        assert_eq!(out[3].unknown_prob, None);
+        // Up to 0.5 m is allowed: nothing moves.
+        let high = GroundCheck {
+            max_height: 0.5,
+            ..check
+        };
+        associate(
+            &pts,
+            &emb,
+            2,
+            &things,
+            &stuff,
+            -2.0,
+            1,
+            Some(&high),
+            &mut out,
+        );
+        assert!(out.iter().all(|a| a.assignment == Assignment::Stuff(1)));
     }
 }

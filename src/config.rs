@@ -86,6 +86,11 @@ pub struct InferenceConfig {
     /// this margin (m) on every side, holds it. None: all k, as in the paper.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub thing_box_margin: Option<f32>,
+    /// The ground gate (not in the paper): where set, a point that the association puts on a
+    /// ground class but that lies higher above its ground cell than the gate allows competes
+    /// again without the ground classes. None: as in the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_gate: Option<GroundGate>,
     /// β of eq. (2): weight of the 3D distance against the embedding distance in DBSCAN.
     pub beta: f32,
     /// DBSCAN radius in the combined space of eq. (2).
@@ -95,6 +100,21 @@ pub struct InferenceConfig {
     /// Unknown clusters with fewer points than this are not reported as instances.
     pub min_unknown_points: usize,
 }
+
+/// Which stuff classes lie on the ground, and how far above it they may reach.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroundGate {
+    /// Names of the stuff classes that lie on the ground (road; sidewalk, parking or terrain
+    /// where a model has them, never building or vegetation).
+    pub classes: Vec<String>,
+    /// How high (m) above the lowest point that the association put on a ground class in its
+    /// ground cell (a [`GROUND_CELL`] square of the BEV plane) a point may go to one.
+    pub max_height: f32,
+}
+
+/// Edge (m) of the BEV squares over which the ground gate takes the ground's height: the one of
+/// 1, 2 and 4 m that scored best on `val` (`docs/results.md`).
+pub const GROUND_CELL: f32 = 2.0;
 
 impl InferenceConfig {
     /// τ of each of `things` thing classes.
@@ -115,9 +135,26 @@ impl InferenceConfig {
         self.class_score_thresholds.clear();
     }
 
-    /// [`Self::validate`], and per-class thresholds (if any) for exactly `things` classes.
-    pub fn validate_for(&self, things: usize) -> Result<()> {
+    /// [`Self::validate`], per-class thresholds (if any) for exactly the thing classes of
+    /// `classes`, and a ground gate (if any) over stuff classes among them.
+    pub fn validate_for(&self, classes: &[ClassInfo]) -> Result<()> {
         self.validate()?;
+        if let Some(gate) = &self.ground_gate {
+            for name in &gate.classes {
+                if !classes
+                    .iter()
+                    .any(|c| c.kind == ClassKind::Stuff && &c.name == name)
+                {
+                    return Err(Error::InvalidArgument(format!(
+                        "ground_gate names `{name}`, which is not a stuff class of the model"
+                    )));
+                }
+            }
+        }
+        let things = classes
+            .iter()
+            .filter(|c| c.kind == ClassKind::Thing)
+            .count();
         let n = self.class_score_thresholds.len();
         if n != 0 && n != things {
             return Err(Error::InvalidArgument(format!(
@@ -162,6 +199,17 @@ impl InferenceConfig {
             .filter(|m| !(m.is_finite() && *m >= 0.0))
         {
             return bad(format!("thing_box_margin must be finite and ≥ 0, got {m}"));
+        }
+        if let Some(g) = &self.ground_gate {
+            if !(g.max_height.is_finite() && g.max_height >= 0.0) {
+                return bad(format!(
+                    "ground_gate.max_height must be finite and ≥ 0, got {}",
+                    g.max_height
+                ));
+            }
+            if g.classes.is_empty() {
+                return bad("ground_gate needs at least one class".into());
+            }
         }
         if !(0.0..=1.0).contains(&self.beta) {
             return bad(format!("beta must be in [0, 1], got {}", self.beta));
@@ -262,6 +310,7 @@ impl ModelConfig {
                 nms_iou_threshold: 0.1,
                 k_nearest: 4,
                 thing_box_margin: None,
+                ground_gate: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -304,6 +353,7 @@ impl ModelConfig {
                 nms_iou_threshold: 0.1,
                 k_nearest: 4,
                 thing_box_margin: None,
+                ground_gate: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -342,6 +392,7 @@ impl ModelConfig {
                 nms_iou_threshold: 0.1,
                 k_nearest: 4,
                 thing_box_margin: None,
+                ground_gate: None,
                 beta: 0.5,
                 dbscan_eps: 0.8,
                 dbscan_min_points: 3,
@@ -435,7 +486,7 @@ impl ModelConfig {
             return bad("label ids must fit in 16 bits (SemanticKITTI label files)".into());
         }
         self.inference
-            .validate_for(self.num_things())
+            .validate_for(&self.classes)
             .map_err(|e| Error::BadConfig(format!("inference defaults: {e}")))
     }
 
@@ -526,6 +577,31 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("known presets"));
+    }
+
+    #[test]
+    fn a_ground_gate_names_stuff_classes_and_a_height() {
+        let mut c = ModelConfig::default_preset();
+        let gate = |classes: &[&str], max_height| GroundGate {
+            classes: classes.iter().map(|c| c.to_string()).collect(),
+            max_height,
+        };
+        // Files written before the field existed have none.
+        assert!(!c.to_json().contains("ground_gate"));
+        c.inference.ground_gate = Some(gate(&["road"], 0.1));
+        c.validate().unwrap();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        for (bad, want) in [
+            (gate(&["vehicle"], 0.1), "`vehicle`"),
+            (gate(&["lawn"], 0.1), "`lawn`"),
+            (gate(&[], 0.1), "at least one class"),
+            (gate(&["road"], -0.1), "max_height"),
+            (gate(&["road"], f32::NAN), "max_height"),
+        ] {
+            c.inference.ground_gate = Some(bad);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(want), "{e}");
+        }
     }
 
     #[test]

@@ -8,10 +8,10 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use crate::associate::{associate, Assignment, Association, BoxGate, ThingSet};
+use crate::associate::{associate, Assignment, Association, BoxGate, GroundCheck, ThingSet};
 use crate::bev;
 use crate::cluster::{Dbscan, NOISE};
-use crate::config::{InferenceConfig, ModelConfig};
+use crate::config::{ClassKind, InferenceConfig, ModelConfig};
 use crate::decode::{self, Anchor, Prototype};
 use crate::error::{Error, Result};
 use crate::network::{Network, Workspace};
@@ -215,7 +215,7 @@ impl Session {
 
     /// Replace the inference parameters (τ, NMS, k, β, DBSCAN); checked first, unchanged on error.
     pub fn set_inference(&mut self, inference: InferenceConfig) -> Result<()> {
-        inference.validate_for(self.model.config.num_things())?;
+        inference.validate_for(&self.model.config.classes)?;
         self.inference = inference;
         Ok(())
     }
@@ -373,6 +373,22 @@ impl Session {
                 margin,
             }),
         };
+        // The ground gate's classes, by stuff prototype.
+        let ground: Vec<bool> = match &inf.ground_gate {
+            Some(gate) => cfg
+                .classes
+                .iter()
+                .filter(|c| c.kind == ClassKind::Stuff)
+                .map(|c| gate.classes.contains(&c.name))
+                .collect(),
+            None => Vec::new(),
+        };
+        let check = inf.ground_gate.as_ref().map(|gate| GroundCheck {
+            ground: &ground,
+            max_height: gate.max_height,
+            x: cfg.roi.x,
+            y: cfg.roi.y,
+        });
         associate(
             &fr.pts,
             &fr.emb,
@@ -381,6 +397,7 @@ impl Session {
             &stuff_protos,
             raw.unknown,
             inf.k_nearest,
+            check.as_ref(),
             &mut fr.assoc,
         );
         let t_assoc = Instant::now();

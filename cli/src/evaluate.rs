@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use osis::config::GroundGate;
 use osis::dataset::Dataset;
 use osis::Model;
 use osis_eval::{evaluate, predict, Method, Overrides};
@@ -46,22 +47,74 @@ pub struct PredictArgs {
     /// Override the box gate: a point competes only with those of its nearest thing anchors
     /// whose BEV box, grown by this margin (m), holds it; `off` for none, as in the paper
     /// (methods that use the model).
-    #[arg(long, value_parser = parse_margin)]
-    box_margin: Option<Margin>,
+    #[arg(long, value_parser = parse_metres)]
+    box_margin: Option<Metres>,
+    #[command(flatten)]
+    ground: GroundArgs,
 }
 
-/// A box-gate margin on the command line: metres, or `off` (its range is checked with the
-/// rest of the inference settings).
-#[derive(Clone, Copy, Debug)]
-struct Margin(Option<f32>);
+/// The ground gate's options, shared by `predict` and `tune`.
+#[derive(clap::Args)]
+struct GroundArgs {
+    /// Override the ground gate: a point the association puts on a ground class but that lies
+    /// more than this height (m) above the lowest such point of its 2 m ground cell competes
+    /// again without the ground classes; `off` for none, as in the paper (methods that use the
+    /// model).
+    #[arg(long, value_parser = parse_metres)]
+    ground_height: Option<Metres>,
+    /// The ground gate's stuff classes, comma-separated (default: the model's gate's; needed
+    /// where the model has none).
+    #[arg(long, value_delimiter = ',')]
+    ground_classes: Option<Vec<String>>,
+}
 
-fn parse_margin(s: &str) -> Result<Margin, String> {
+impl GroundArgs {
+    /// The ground gate these options set over `model`'s, if they set one (Some(None): off).
+    fn gate(&self, model: Option<&Model>) -> osis::Result<Option<Option<GroundGate>>> {
+        let own = model.and_then(|m| m.config().inference.ground_gate.clone());
+        let bad = |m: &str| Err(osis::Error::InvalidArgument(m.into()));
+        match (self.ground_height, &self.ground_classes) {
+            (None, None) => Ok(None),
+            (Some(Metres(None)), None) => Ok(Some(None)),
+            (Some(Metres(None)), Some(_)) => bad("--ground-classes with --ground-height off"),
+            (h, classes) => {
+                let max_height =
+                    match (h, &own) {
+                        (Some(Metres(Some(h))), _) => h,
+                        (_, Some(g)) => g.max_height,
+                        _ => return bad(
+                            "--ground-classes needs --ground-height: the model has no ground gate",
+                        ),
+                    };
+                let classes =
+                    match (classes, own) {
+                        (Some(c), _) => c.clone(),
+                        (None, Some(g)) => g.classes,
+                        (None, None) => return bad(
+                            "--ground-height needs --ground-classes: the model has no ground gate",
+                        ),
+                    };
+                Ok(Some(Some(GroundGate {
+                    classes,
+                    max_height,
+                })))
+            }
+        }
+    }
+}
+
+/// A length on the command line: metres, or `off` (its range is checked with the rest of the
+/// inference settings).
+#[derive(Clone, Copy, Debug)]
+struct Metres(Option<f32>);
+
+fn parse_metres(s: &str) -> Result<Metres, String> {
     if s == "off" {
-        return Ok(Margin(None));
+        return Ok(Metres(None));
     }
     s.parse::<f32>()
-        .map(|m| Margin(Some(m)))
-        .map_err(|_| format!("a margin is metres or `off`, got {s:?}"))
+        .map(|m| Metres(Some(m)))
+        .map_err(|_| format!("expected metres or `off`, got {s:?}"))
 }
 
 #[derive(clap::Args)]
@@ -99,6 +152,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         k_nearest: args.k_nearest,
         nms_iou_threshold: args.nms_iou,
         thing_box_margin: args.box_margin.map(|m| m.0),
+        ground_gate: args.ground.gate(model.as_deref())?,
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(
@@ -157,8 +211,12 @@ pub struct TuneArgs {
     k_nearest: Option<usize>,
     /// The box gate (as for `osis predict`), while tuning and in the tuned weights' config
     /// (default: the weights' own).
-    #[arg(long, value_parser = parse_margin)]
-    box_margin: Option<Margin>,
+    #[arg(long, value_parser = parse_metres)]
+    box_margin: Option<Metres>,
+    /// The ground gate (as for `osis predict`), while tuning and in the tuned weights' config
+    /// (default: the weights' own).
+    #[command(flatten)]
+    ground: GroundArgs,
 }
 
 pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
@@ -173,6 +231,7 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     let fixed = Overrides {
         k_nearest: args.k_nearest,
         thing_box_margin: args.box_margin.map(|m| m.0),
+        ground_gate: args.ground.gate(Some(&model))?,
         ..Overrides::default()
     };
     let report = osis_eval::tune::tune_thresholds(
@@ -215,6 +274,14 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     match report.thing_box_margin {
         Some(m) => println!("box gate: anchors' boxes grown by {m} m"),
         None => println!("box gate: off"),
+    }
+    match &report.ground_gate {
+        Some(g) => println!(
+            "ground gate: {} up to {} m above the ground",
+            g.classes.join(", "),
+            g.max_height
+        ),
+        None => println!("ground gate: off"),
     }
     weights.config.inference = fixed.apply(weights.config.inference.clone());
     weights.config.inference.class_score_thresholds = report.picked.clone();

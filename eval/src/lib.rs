@@ -8,7 +8,7 @@ pub mod tune;
 use std::path::Path;
 use std::sync::Arc;
 
-use osis::config::InferenceConfig;
+use osis::config::{GroundGate, InferenceConfig};
 use osis::dataset::{Dataset, Group};
 use osis::io::{pack_label, write_labels};
 use osis::rng::SplitMix64;
@@ -207,7 +207,7 @@ pub struct PredictReport {
 
 /// Inference settings set over the model's own for a prediction run (methods that use the
 /// model); `None` keeps the model's.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct Overrides {
     /// One τ for every class (replaces the per-class ones).
     pub score_threshold: Option<f32>,
@@ -221,6 +221,8 @@ pub struct Overrides {
     pub nms_iou_threshold: Option<f32>,
     /// The box gate's margin (Some(None): no gate).
     pub thing_box_margin: Option<Option<f32>>,
+    /// The ground gate (Some(None): no gate).
+    pub ground_gate: Option<Option<GroundGate>>,
 }
 
 impl Overrides {
@@ -243,6 +245,9 @@ impl Overrides {
         }
         if let Some(m) = self.thing_box_margin {
             inf.thing_box_margin = m;
+        }
+        if let Some(g) = &self.ground_gate {
+            inf.ground_gate = g.clone();
         }
         inf
     }
@@ -484,6 +489,7 @@ mod tests {
                 kept.k_nearest,
                 kept.nms_iou_threshold,
                 kept.thing_box_margin,
+                &kept.ground_gate,
                 &kept.class_score_thresholds
             ),
             (
@@ -492,6 +498,7 @@ mod tests {
                 base.k_nearest,
                 base.nms_iou_threshold,
                 base.thing_box_margin,
+                &base.ground_gate,
                 &base.class_score_thresholds
             )
         );
@@ -502,8 +509,13 @@ mod tests {
             k_nearest: Some(2),
             nms_iou_threshold: Some(0.3),
             thing_box_margin: Some(Some(0.5)),
+            ground_gate: Some(Some(GroundGate {
+                classes: vec!["road".into()],
+                max_height: 0.1,
+            })),
         };
         let inf = o.apply(base.clone());
+        assert_eq!(inf.ground_gate.as_ref().map(|g| g.max_height), Some(0.1));
         assert_eq!(
             (
                 inf.score_threshold,
@@ -521,6 +533,11 @@ mod tests {
             ..Overrides::default()
         };
         assert_eq!(off.apply(inf.clone()).thing_box_margin, None);
+        let off = Overrides {
+            ground_gate: Some(None),
+            ..Overrides::default()
+        };
+        assert_eq!(off.apply(inf.clone()).ground_gate, None);
         // One τ for all replaces the per-class ones; the rest stays.
         assert!(inf.class_score_thresholds.is_empty());
         assert_eq!(inf.beta, base.beta);
@@ -553,6 +570,16 @@ mod tests {
                     ..Overrides::default()
                 },
                 "thing_box_margin",
+            ),
+            (
+                Overrides {
+                    ground_gate: Some(Some(GroundGate {
+                        classes: vec!["road".into()],
+                        max_height: f32::INFINITY,
+                    })),
+                    ..Overrides::default()
+                },
+                "ground_gate.max_height",
             ),
         ] {
             let e = bad.apply(base.clone()).validate().unwrap_err().to_string();

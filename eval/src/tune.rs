@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use osis::config::ClassKind;
+use osis::config::{ClassKind, GroundGate};
 use osis::dataset::Dataset;
 use osis::{Error, Model, Result};
 use serde::Serialize;
@@ -34,20 +34,37 @@ pub struct TuneReport {
     pub k_nearest: usize,
     /// The box gate's margin while tuning (None: no gate).
     pub thing_box_margin: Option<f32>,
+    /// The ground gate while tuning (None: no gate).
+    #[serde(serialize_with = "shortest_gate")]
+    pub ground_gate: Option<GroundGate>,
 }
 
-/// f32s as their shortest decimal forms (0.9995, not 0.9994999766349792).
+/// An f32 as the f64 of its shortest decimal form (0.9995, not 0.9994999766349792), which is
+/// how it stays short in the record (a JSON value holds f64s).
+fn short(x: f32) -> f64 {
+    x.to_string()
+        .parse()
+        .expect("a float's decimal form parses")
+}
+
+/// f32s as their shortest decimal forms.
 fn shortest<S: serde::Serializer>(v: &[f32], s: S) -> std::result::Result<S::Ok, S::Error> {
     use serde::ser::SerializeSeq;
     let mut seq = s.serialize_seq(Some(v.len()))?;
-    for x in v {
-        let d: f64 = x
-            .to_string()
-            .parse()
-            .expect("a float's decimal form parses");
-        seq.serialize_element(&d)?;
+    for &x in v {
+        seq.serialize_element(&short(x))?;
     }
     seq.end()
+}
+
+/// A ground gate with its height in its shortest decimal form.
+fn shortest_gate<S: serde::Serializer>(
+    g: &Option<GroundGate>,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    g.as_ref()
+        .map(|g| serde_json::json!({ "classes": g.classes, "max_height": short(g.max_height) }))
+        .serialize(s)
 }
 
 /// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`), with the
@@ -88,7 +105,7 @@ pub fn tune_thresholds(
             let out = work.join(format!("tau{g}-split{d}"));
             let overrides = Overrides {
                 score_threshold: Some(tau),
-                ..*fixed
+                ..fixed.clone()
             };
             predict(
                 ds,
@@ -137,5 +154,6 @@ pub fn tune_thresholds(
         picked,
         k_nearest: tuned.k_nearest,
         thing_box_margin: tuned.thing_box_margin,
+        ground_gate: tuned.ground_gate.clone(),
     })
 }

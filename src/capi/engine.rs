@@ -42,9 +42,15 @@ pub struct osis_options {
     /// anchors whose BEV box, grown by this margin (m, ≥ 0) on every side, holds it.
     /// `INFINITY`: no gate, as in the paper. Negative: the model's setting. A double, so that
     /// the struct grew past the previous one's tail padding: `struct_size` tells them apart.
-    /// The last field so far: a struct from an older header, which ends before a field, is
-    /// still accepted (the fields it lacks take their defaults).
     pub thing_box_margin: f64,
+    /// The ground gate (not in the paper): a point the association puts on one of the model's
+    /// ground classes (its config's `ground_gate.classes`) but that lies more than this height
+    /// (m, ≥ 0) above the lowest such point of its 2 m ground cell competes again without
+    /// them. `INFINITY`: no gate, as in the paper. Negative: the model's setting. A height on
+    /// a model without a ground gate is refused (the classes are the model's to name). The
+    /// last field so far: a struct from an older header, which ends before a field, is still
+    /// accepted (the fields it lacks take their defaults).
+    pub ground_height: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -96,11 +102,15 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     min_unknown_points: -1,
     threads: -1,
     thing_box_margin: -1.0,
+    ground_height: -1.0,
 };
 
 /// Size of the options struct before `thing_box_margin` (the one with `threads` last).
 #[cfg(test)]
 const OPTIONS_V0_2_SIZE: usize = std::mem::offset_of!(osis_options, thing_box_margin);
+/// Size of the options struct before `ground_height` (the one with `thing_box_margin` last).
+#[cfg(test)]
+const OPTIONS_V0_3_SIZE: usize = std::mem::offset_of!(osis_options, ground_height);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -186,6 +196,19 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     let v = o.thing_box_margin;
     if v.is_nan() || v >= 0.0 {
         inf.thing_box_margin = (v != f64::INFINITY).then_some(v as f32);
+    }
+    let v = o.ground_height;
+    if v == f64::INFINITY {
+        inf.ground_gate = None;
+    } else if v.is_nan() || v >= 0.0 {
+        match &mut inf.ground_gate {
+            Some(g) => g.max_height = v as f32,
+            None => {
+                return Err(Error::InvalidArgument(format!(
+                    "options.ground_height is {v}, but the model has no ground gate: its config names the ground classes (INFINITY or negative here)"
+                )))
+            }
+        }
     }
     inf.validate().map_err(|e| {
         Error::InvalidArgument(format!(
@@ -572,6 +595,10 @@ mod tests {
         // A model with a box gate of its own, so that "the model's setting" is told from "off".
         let mut cfg = crate::config::ModelConfig::tiny();
         cfg.inference.thing_box_margin = Some(0.25);
+        cfg.inference.ground_gate = Some(crate::config::GroundGate {
+            classes: vec!["road".into()],
+            max_height: 0.1,
+        });
         let m = Model::from_weights(&crate::weights::Weights::random(&cfg, 1).unwrap()).unwrap();
         let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
         unsafe { osis_options_default(o.as_mut_ptr()) };
@@ -627,6 +654,45 @@ mod tests {
             Some(0.25)
         );
         o.struct_size = std::mem::size_of::<osis_options>();
+        // The ground gate: a height over the model's classes, off (∞), or the model's
+        // (negative); NaN and a float's overflow are refused by name, and so is a height on a
+        // model without a gate of its own.
+        o.thing_box_margin = -1.0;
+        let plain = Model::from_weights(
+            &crate::weights::Weights::random(&crate::config::ModelConfig::tiny(), 1).unwrap(),
+        )
+        .unwrap();
+        o.ground_height = 0.2;
+        assert!(apply_options(&plain, &o)
+            .unwrap_err()
+            .to_string()
+            .contains("no ground gate"));
+        let height = |m: &Model, o: &osis_options| {
+            apply_options(m, o)
+                .unwrap()
+                .inference
+                .ground_gate
+                .map(|g| (g.classes, g.max_height))
+        };
+        let road = || vec!["road".to_string()];
+        for (v, want) in [(0.2, Some(0.2)), (f64::INFINITY, None), (-1.0, Some(0.1))] {
+            o.ground_height = v;
+            assert_eq!(height(&m, &o), want.map(|h| (road(), h)), "{v}");
+        }
+        o.ground_height = f64::INFINITY;
+        assert_eq!(height(&plain, &o), None);
+        for bad in [f64::NAN, 1e300] {
+            o.ground_height = bad;
+            assert!(apply_options(&m, &o)
+                .unwrap_err()
+                .to_string()
+                .contains("ground_gate.max_height"));
+        }
+        // The struct before the ground gate: the model's gate.
+        o.struct_size = OPTIONS_V0_3_SIZE;
+        assert_eq!(height(&m, &o), Some((road(), 0.1)));
+        o.struct_size = std::mem::size_of::<osis_options>();
+        o.ground_height = -1.0;
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();

@@ -171,8 +171,12 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.thing_box_margin = NAN;
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "thing_box_margin");
     osis_options_default(&o);
+    o.ground_height = 0.1; /* this model has no ground gate to set a height for */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_height");
+    osis_options_default(&o);
     o.k_nearest = 2;
     o.thing_box_margin = INFINITY; /* no box gate, as in the paper */
+    o.ground_height = INFINITY;    /* no ground gate */
     CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
     osis_free(e2);
     /* an older header's struct ends before `threads` and is still accepted */

@@ -57,6 +57,7 @@ class _Options(ctypes.Structure):
         ("min_unknown_points", ctypes.c_int32),
         ("threads", ctypes.c_int32),
         ("thing_box_margin", ctypes.c_double),
+        ("ground_height", ctypes.c_double),
     ]
 
 
