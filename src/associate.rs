@@ -5,6 +5,7 @@
 //! the point drops out of its competitors.
 
 use std::num::NonZero;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
@@ -613,7 +614,7 @@ pub fn associate(
         unknown_score,
         candidates: candidates.as_ref(),
     };
-    one_pass(&step, points, embeddings, stuff, out);
+    one_pass(&step, points, embeddings, stuff, ground, out);
     if let Some(check) = ground {
         gate_ground(&step, points, embeddings, stuff, check, out);
     }
@@ -636,8 +637,13 @@ fn one_pass(
     points: &[[f32; 3]],
     embeddings: &[f32],
     stuff: &[Prototype],
+    ground: Option<&GroundCheck>,
     out: &mut Vec<Association>,
 ) {
+    if let Some(g) = ground {
+        assert!(g.marks.len() >= points.len(), "a ground mark per point");
+    }
+    let grid = ground.map(GroundCheck::grid);
     let Step {
         dim,
         things,
@@ -703,7 +709,8 @@ fn one_pass(
     out.par_chunks_mut(CHUNK)
         .zip(points.par_chunks(CHUNK))
         .zip(embeddings.par_chunks(CHUNK * dim))
-        .for_each_init(Work::default, |work, ((out, pts), emb)| {
+        .enumerate()
+        .for_each_init(Work::default, |work, (c, ((out, pts), emb))| {
             let Work {
                 near,
                 chosen: buf,
@@ -788,6 +795,12 @@ fn one_pass(
                     o.unknown_prob = (o.assignment == Assignment::Unknown).then(|| u[l] / denom[l]);
                 }
             }
+            if let (Some(g), Some(grid)) = (ground, grid) {
+                let marks = &g.marks[c * CHUNK..c * CHUNK + pts.len()];
+                for ((m, p), a) in marks.iter().zip(pts).zip(out.iter()) {
+                    m.store(g.mark(p, a, grid), Relaxed);
+                }
+            }
         });
 }
 
@@ -801,6 +814,42 @@ pub struct GroundCheck<'a> {
     /// The region's x and y ranges, which hold every point.
     pub x: [f32; 2],
     pub y: [f32; 2],
+    /// Scratch of at least one entry per point, kept by the caller from frame to frame: the
+    /// first pass marks each point with its square and, if it went to a ground class, its
+    /// height, while the point is still in cache.
+    pub marks: &'a [AtomicU64],
+}
+
+impl GroundCheck<'_> {
+    /// Squares of the ground grid along x and y.
+    fn grid(&self) -> (usize, usize) {
+        let n = |r: [f32; 2]| (((r[1] - r[0]) / GROUND_CELL).ceil() as usize).max(1);
+        (n(self.x), n(self.y))
+    }
+
+    /// A point's mark: its square (low half) and, if it went to a ground class, its height
+    /// (high half; +∞ if not), without a branch on either. Points lie inside the region; the
+    /// clamp keeps a rounding at an edge inside the grid. (Through i32: converted to usize,
+    /// the floor's loop ran 1.5 times as long.)
+    #[inline]
+    fn mark(&self, p: &[f32; 3], a: &Association, (nx, ny): (usize, usize)) -> u64 {
+        let c = |v: f32, r: [f32; 2], n: usize| {
+            (((v - r[0]) * (1.0 / GROUND_CELL)) as i32).clamp(0, n as i32 - 1) as u32
+        };
+        let cell = c(p[1], self.y, ny) * nx as u32 + c(p[0], self.x, nx);
+        let ground = match a.assignment {
+            Assignment::Stuff(s) => self.ground.get(s as usize).copied().unwrap_or(false),
+            _ => false,
+        };
+        let z = if ground { p[2] } else { f32::INFINITY };
+        u64::from(z.to_bits()) << 32 | u64::from(cell)
+    }
+}
+
+/// A mark's square and height.
+#[inline]
+fn unmark(m: u64) -> (usize, f32) {
+    ((m & 0xFFFF_FFFF) as usize, f32::from_bits((m >> 32) as u32))
 }
 
 /// Points the first pass put on a ground class are checked against the ground under them:
@@ -822,34 +871,29 @@ fn gate_ground(
     let dim = step.dim;
     assert_eq!(check.ground.len(), stuff.len());
     assert_eq!(out.len(), points.len());
-    let cells = |r: [f32; 2]| (((r[1] - r[0]) / GROUND_CELL).ceil() as usize).max(1);
-    let (nx, ny) = (cells(check.x), cells(check.y));
-    // Points lie inside the region; the clamp keeps a rounding at an edge inside the grid.
-    // (Through i32: converted to usize, the floor loop ran 1.5 times as long.)
-    let per_cell = 1.0 / GROUND_CELL;
-    let cell = |p: &[f32; 3]| {
-        let c = |v: f32, r: [f32; 2], n: usize| {
-            (((v - r[0]) * per_cell) as i32).clamp(0, n as i32 - 1) as usize
-        };
-        c(p[1], check.y, ny) * nx + c(p[0], check.x, nx)
-    };
-    let on_ground =
-        |a: &Association| matches!(a.assignment, Assignment::Stuff(s) if check.ground[s as usize]);
-    // The lowest ground point of each cell: a grid per piece of the points on the pool (one
-    // piece a thread: the points are read once, from memory), then the pieces' minima.
+    let (nx, ny) = check.grid();
+    let marks = &check.marks[..points.len()];
+    // The lowest ground point of each square: a grid per piece of the marks on the pool, then
+    // the pieces' minima. Neighbouring points often share a square: the even and the odd
+    // ones take a grid each, so that each minimum waits on the one before the last.
     let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
-    let floor = points
+    let floor = marks
         .par_chunks(piece)
-        .zip(out.par_chunks(piece))
-        .map(|(pts, assoc)| {
-            let mut g = vec![f32::INFINITY; nx * ny];
-            for (p, a) in pts.iter().zip(assoc) {
-                if on_ground(a) {
-                    let c = cell(p);
-                    g[c] = g[c].min(p[2]);
+        .map(|marks| {
+            let mut g = vec![f32::INFINITY; 2 * nx * ny];
+            let (even, odd) = g.split_at_mut(nx * ny);
+            for pair in marks.chunks(2) {
+                let (c, z) = unmark(pair[0].load(Relaxed));
+                even[c] = even[c].min(z);
+                if let Some(m) = pair.get(1) {
+                    let (c, z) = unmark(m.load(Relaxed));
+                    odd[c] = odd[c].min(z);
                 }
             }
-            g
+            even.iter()
+                .zip(odd.iter())
+                .map(|(a, b)| a.min(*b))
+                .collect::<Vec<f32>>()
         })
         .reduce(
             || vec![f32::INFINITY; nx * ny],
@@ -860,18 +904,25 @@ fn gate_ground(
                 a
             },
         );
-    // The ground points high above their floor, piece by piece.
-    let high: Vec<usize> = points
+    // The ground points high above their floor, piece by piece, each written without a branch:
+    // every index is stored, and the count moves past the ones that are high (a height of +∞,
+    // not on the ground, is never high).
+    let high: Vec<usize> = marks
         .par_chunks(piece)
-        .zip(out.par_chunks(piece))
         .enumerate()
-        .flat_map_iter(|(k, (pts, assoc))| {
-            let first = k * piece;
-            pts.iter()
-                .zip(assoc)
-                .enumerate()
-                .filter(|(_, (p, a))| on_ground(a) && p[2] - floor[cell(p)] > check.max_height)
-                .map(move |(i, _)| first + i)
+        .flat_map_iter(|(k, marks)| {
+            let mut found = Vec::new();
+            let mut buf = [0usize; 1024];
+            for (b, block) in marks.chunks(buf.len()).enumerate() {
+                let mut n = 0;
+                for (i, m) in block.iter().enumerate() {
+                    let (c, z) = unmark(m.load(Relaxed));
+                    buf[n] = k * piece + b * 1024 + i;
+                    n += usize::from(z != f32::INFINITY && z - floor[c] > check.max_height);
+                }
+                found.extend_from_slice(&buf[..n]);
+            }
+            found
         })
         .collect();
     if high.is_empty() {
@@ -889,7 +940,7 @@ fn gate_ground(
         .collect();
     let others: Vec<Prototype> = kept.iter().map(|&s| stuff[s as usize].clone()).collect();
     let mut again = Vec::new();
-    one_pass(step, &pts, &emb, &others, &mut again);
+    one_pass(step, &pts, &emb, &others, None, &mut again);
     for (&i, mut a) in high.iter().zip(again) {
         if let Assignment::Stuff(s) = a.assignment {
             a.assignment = Assignment::Stuff(kept[s as usize]);
@@ -1326,11 +1377,13 @@ mod tests {
         let mut out = Vec::new();
         associate(&pts, &emb, 2, &things, &stuff, -2.0, 1, None, &mut out);
         assert!(out.iter().all(|a| a.assignment == Assignment::Stuff(1)));
+        let marks: Vec<AtomicU64> = (0..pts.len()).map(|_| AtomicU64::new(0)).collect();
         let check = GroundCheck {
             ground: &[false, true, false],
             max_height: 0.1,
             x: [-4.0, 8.0],
             y: [-4.0, 8.0],
+            marks: &marks,
         };
         associate(
             &pts,

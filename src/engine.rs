@@ -3,6 +3,7 @@
 //! [`Session`] with its sweep history.
 
 use std::path::Path;
+use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -135,6 +136,8 @@ struct Frame {
     /// φ of every point (N × F).
     emb: Vec<f32>,
     assoc: Vec<Association>,
+    /// The ground gate's mark of each point (see [`GroundCheck::marks`]).
+    ground_marks: Vec<AtomicU64>,
     /// Indices (into `pts`) of the unknown points and their eq. (2) features.
     unknown: Vec<u32>,
     features: Vec<f32>,
@@ -383,11 +386,16 @@ impl Session {
                 .collect(),
             None => Vec::new(),
         };
+        if inf.ground_gate.is_some() && fr.ground_marks.len() < fr.pts.len() {
+            fr.ground_marks
+                .resize_with(fr.pts.len(), || AtomicU64::new(0));
+        }
         let check = inf.ground_gate.as_ref().map(|gate| GroundCheck {
             ground: &ground,
             max_height: gate.max_height,
             x: cfg.roi.x,
             y: cfg.roi.y,
+            marks: &fr.ground_marks,
         });
         associate(
             &fr.pts,
