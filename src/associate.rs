@@ -1375,8 +1375,13 @@ mod tests {
         let pts: Vec<[f32; 3]> = cases.iter().map(|c| c.0).collect();
         let emb: Vec<f32> = cases.iter().flat_map(|c| c.1).collect();
         let mut out = Vec::new();
-        associate(&pts, &emb, 2, &things, &stuff, -2.0, 1, None, &mut out);
-        assert!(out.iter().all(|a| a.assignment == Assignment::Stuff(1)));
+        let mut run = |check: Option<&GroundCheck>| {
+            associate(&pts, &emb, 2, &things, &stuff, -2.0, 1, check, &mut out);
+            out.clone()
+        };
+        let on_the_ground =
+            |out: &[Association]| out.iter().all(|a| a.assignment == Assignment::Stuff(1));
+        assert!(on_the_ground(&run(None)));
         let marks: Vec<AtomicU64> = (0..pts.len()).map(|_| AtomicU64::new(0)).collect();
         let check = GroundCheck {
             ground: &[false, true, false],
@@ -1385,17 +1390,7 @@ mod tests {
             y: [-4.0, 8.0],
             marks: &marks,
         };
-        associate(
-            &pts,
-            &emb,
-            2,
-            &things,
-            &stuff,
-            -2.0,
-            1,
-            Some(&check),
-            &mut out,
-        );
+        let out = run(Some(&check));
         let got: Vec<Assignment> = out.iter().map(|a| a.assignment).collect();
         use Assignment::{Stuff, Unknown};
         assert_eq!(
@@ -1415,17 +1410,6 @@ mod tests {
             max_height: 0.5,
             ..check
         };
-        associate(
-            &pts,
-            &emb,
-            2,
-            &things,
-            &stuff,
-            -2.0,
-            1,
-            Some(&high),
-            &mut out,
-        );
-        assert!(out.iter().all(|a| a.assignment == Assignment::Stuff(1)));
+        assert!(on_the_ground(&run(Some(&high))));
     }
 }

@@ -603,31 +603,26 @@ mod tests {
         let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
         unsafe { osis_options_default(o.as_mut_ptr()) };
         let mut o = unsafe { o.assume_init() };
+        // Whether the options are refused with a message that names `what`.
+        let refused = |m: &Model, o: &osis_options, what: &str| {
+            apply_options(m, o).unwrap_err().to_string().contains(what)
+        };
         let got = apply_options(&m, &o).unwrap();
         assert_eq!(
             (got.inference, got.threads),
             (m.config().inference.clone(), 0)
         );
         o.beta = 2.0;
-        assert!(apply_options(&m, &o)
-            .unwrap_err()
-            .to_string()
-            .contains("beta"));
+        assert!(refused(&m, &o, "beta"));
         o.beta = 0.25;
         o.k_nearest = 0;
-        assert!(apply_options(&m, &o)
-            .unwrap_err()
-            .to_string()
-            .contains("k_nearest"));
+        assert!(refused(&m, &o, "k_nearest"));
         o.k_nearest = 2;
         assert_eq!(apply_options(&m, &o).unwrap().inference.k_nearest, 2);
         o.threads = 3;
         assert_eq!(apply_options(&m, &o).unwrap().threads, 3);
         o.threads = 5000;
-        assert!(apply_options(&m, &o)
-            .unwrap_err()
-            .to_string()
-            .contains("threads"));
+        assert!(refused(&m, &o, "threads"));
         o.threads = 3;
         // The box gate: a margin, off (∞), or the model's (negative); NaN is refused by name.
         for (v, want) in [(0.5, Some(0.5)), (f64::INFINITY, None), (-1.0, Some(0.25))] {
@@ -640,10 +635,7 @@ mod tests {
         }
         for bad in [f64::NAN, 1e300] {
             o.thing_box_margin = bad;
-            assert!(apply_options(&m, &o)
-                .unwrap_err()
-                .to_string()
-                .contains("thing_box_margin"));
+            assert!(refused(&m, &o, "thing_box_margin"));
         }
         // The struct before the gate, which ended in 4 bytes of padding where the margin's
         // float would have gone: its size is not this one's, and the gate is the model's.
@@ -663,10 +655,7 @@ mod tests {
         )
         .unwrap();
         o.ground_height = 0.2;
-        assert!(apply_options(&plain, &o)
-            .unwrap_err()
-            .to_string()
-            .contains("no ground gate"));
+        assert!(refused(&plain, &o, "no ground gate"));
         let height = |m: &Model, o: &osis_options| {
             apply_options(m, o)
                 .unwrap()
@@ -683,10 +672,7 @@ mod tests {
         assert_eq!(height(&plain, &o), None);
         for bad in [f64::NAN, 1e300] {
             o.ground_height = bad;
-            assert!(apply_options(&m, &o)
-                .unwrap_err()
-                .to_string()
-                .contains("ground_gate.max_height"));
+            assert!(refused(&m, &o, "ground_gate.max_height"));
         }
         // The struct before the ground gate: the model's gate.
         o.struct_size = OPTIONS_V0_3_SIZE;
@@ -699,10 +685,7 @@ mod tests {
         assert_eq!((got.inference.k_nearest, got.threads), (2, 0));
         for bad in [8, std::mem::size_of::<osis_options>() + 4] {
             o.struct_size = bad;
-            assert!(apply_options(&m, &o)
-                .unwrap_err()
-                .to_string()
-                .contains("struct_size"));
+            assert!(refused(&m, &o, "struct_size"));
         }
     }
 }
