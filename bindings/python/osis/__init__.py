@@ -175,6 +175,20 @@ class Result:
     timings: dict
 
 
+def _default_options():
+    """The library's default options, after checking that its struct is this binding's: the
+    library writes its own size, so it fills a scratch buffer larger than any struct first."""
+    scratch = (ctypes.c_char * 1024)()
+    _options_default(ctypes.cast(scratch, ctypes.POINTER(_Options)))
+    size = ctypes.c_size_t.from_buffer(scratch).value
+    if size != ctypes.sizeof(_Options):
+        raise RuntimeError(
+            f"the library's osis_options is {size} bytes, this binding's {ctypes.sizeof(_Options)}: "
+            "the binding and the library are from different versions"
+        )
+    return _Options.from_buffer_copy(scratch)
+
+
 class Engine:
     """One sensor stream. Options (k_nearest=..., beta=..., ...) override the model's defaults."""
 
@@ -182,8 +196,7 @@ class Engine:
         if (weights is None) == (model is None):
             raise ValueError("give exactly one of weights (a path) or model (an osis.Model)")
         self._model = model if model is not None else Model(weights)
-        o = _Options()
-        _options_default(ctypes.byref(o))
+        o = _default_options()
         for key, value in options.items():
             if key == "struct_size" or not hasattr(o, key):
                 raise TypeError(f"unknown option {key!r}")

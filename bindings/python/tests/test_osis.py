@@ -69,9 +69,20 @@ def test_bad_input_raises_with_code_and_engine_survives():
     assert e.value.name == "OSIS_ERR_INVALID_ARGUMENT" and "beta" in e.value.message
     with pytest.raises(TypeError):
         osis.Engine(WEIGHTS, no_such_option=1)
+    # The gates: a tiny model has no ground gate to set a height for; off is accepted.
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, ground_height=0.1)
+    assert "ground_height" in e.value.message
+    osis.Engine(WEIGHTS, ground_height=float("inf"), thing_box_margin=float("inf"))
     with pytest.raises(osis.OsisError) as e:
         osis.Model(data=b"not a weights file at all")
     assert e.value.name == "OSIS_ERR_BAD_WEIGHTS"
+
+
+def test_the_options_struct_is_the_librarys():
+    o = osis._default_options()
+    assert o.struct_size == osis.ctypes.sizeof(osis._Options)
+    assert (o.thing_box_margin, o.ground_height) == (-1.0, -1.0)
 
 
 def test_dbscan_matches_a_numpy_reference():
