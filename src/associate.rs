@@ -1412,4 +1412,113 @@ mod tests {
         };
         assert!(on_the_ground(&run(Some(&high))));
     }
+
+    #[test]
+    fn the_ground_gate_matches_associating_the_high_points_on_their_own() {
+        // Many anchors (the k-nearest look-up of the whole frame serves the second pass), three
+        // stuff classes of which the middle one lies on the ground, heights up to 0.3 m.
+        let mut rng = crate::rng::SplitMix64::new(33);
+        let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+        let f = 8;
+        let n = 4000;
+        let points: Vec<[f32; 3]> = (0..n)
+            .map(|_| [v(-30.0, 30.0), v(-30.0, 30.0), v(0.0, 0.3)])
+            .collect();
+        let emb: Vec<f32> = (0..n * f).map(|_| v(-1.0, 1.0)).collect();
+        let proto = |v: &mut dyn FnMut(f64, f64) -> f32| Prototype {
+            mu: (0..f).map(|_| v(-1.0, 1.0)).collect(),
+            log_var: v(-0.5, 0.5),
+        };
+        let centers: Vec<[f32; 2]> = (0..40).map(|_| [v(-30.0, 30.0), v(-30.0, 30.0)]).collect();
+        let protos: Vec<Prototype> = (0..40).map(|_| proto(&mut v)).collect();
+        // The ground's prototype at the centre of the embeddings, so that it wins most points.
+        let mut stuff: Vec<Prototype> = (0..3).map(|_| proto(&mut v)).collect();
+        stuff[1] = Prototype {
+            mu: vec![0.0; f],
+            log_var: 0.0,
+        };
+        let things = ThingSet {
+            centers: &centers,
+            prototypes: &protos,
+            gate: None,
+        };
+        let (k, h, unknown) = (2, 0.1, -3.0);
+        let marks: Vec<AtomicU64> = (0..n).map(|_| AtomicU64::new(0)).collect();
+        let check = GroundCheck {
+            ground: &[false, true, false],
+            max_height: h,
+            x: [-30.0, 30.0],
+            y: [-30.0, 30.0],
+            marks: &marks,
+        };
+        let mut got = Vec::new();
+        associate(
+            &points,
+            &emb,
+            f,
+            &things,
+            &stuff,
+            unknown,
+            k,
+            Some(&check),
+            &mut got,
+        );
+        // The reference: the plain association, the floor of each 2 m square by brute force,
+        // and the high points associated on their own without stuff 1.
+        let mut want = Vec::new();
+        associate(
+            &points, &emb, f, &things, &stuff, unknown, k, None, &mut want,
+        );
+        let square = |p: &[f32; 3]| {
+            (
+                ((p[0] + 30.0) / 2.0) as usize,
+                ((p[1] + 30.0) / 2.0) as usize,
+            )
+        };
+        let on_ground: Vec<bool> = want
+            .iter()
+            .map(|a| a.assignment == Assignment::Stuff(1))
+            .collect();
+        let floor = |p: &[f32; 3]| {
+            points
+                .iter()
+                .zip(&on_ground)
+                .filter(|(q, &g)| g && square(q) == square(p))
+                .map(|(q, _)| q[2])
+                .fold(f32::INFINITY, f32::min)
+        };
+        let high: Vec<usize> = (0..n)
+            .filter(|&i| on_ground[i] && points[i][2] - floor(&points[i]) > h)
+            .collect();
+        let pts: Vec<[f32; 3]> = high.iter().map(|&i| points[i]).collect();
+        let sub: Vec<f32> = high
+            .iter()
+            .flat_map(|&i| emb[i * f..(i + 1) * f].to_vec())
+            .collect();
+        let others = [stuff[0].clone(), stuff[2].clone()];
+        let mut again = Vec::new();
+        associate(
+            &pts, &sub, f, &things, &others, unknown, k, None, &mut again,
+        );
+        for (&i, mut a) in high.iter().zip(again) {
+            if let Assignment::Stuff(s) = a.assignment {
+                a.assignment = Assignment::Stuff([0, 2][s as usize]);
+            }
+            want[i] = a;
+        }
+        let ground = on_ground.iter().filter(|&&g| g).count();
+        assert!(
+            high.len() > 50 && high.len() < ground,
+            "{} of {ground}",
+            high.len()
+        );
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(g.assignment, w.assignment, "point {i}");
+            assert_eq!(
+                g.unknown_prob.map(f32::to_bits),
+                w.unknown_prob.map(f32::to_bits),
+                "point {i}"
+            );
+        }
+    }
 }
