@@ -828,7 +828,7 @@ impl GroundCheck<'_> {
     }
 
     /// A point's mark: its square (low half) and, if it went to a ground class, its height
-    /// (high half; +∞ if not), without a branch on either. Points lie inside the region; the
+    /// (high half; +∞ if not). Points lie inside the region; the
     /// clamp keeps a rounding at an edge inside the grid. (Through i32: converted to usize,
     /// the floor's loop ran 1.5 times as long.)
     #[inline]
@@ -904,20 +904,21 @@ fn gate_ground(
                 a
             },
         );
-    // The ground points high above their floor, piece by piece, each written without a branch:
-    // every index is stored, and the count moves past the ones that are high (a height of +∞,
-    // not on the ground, is never high).
+    // The ground points high above their floor, piece by piece, a block at a time: every index
+    // is stored, and the count moves past the ones that are high (a height of +∞, not on the
+    // ground, is never high).
     let high: Vec<usize> = marks
         .par_chunks(piece)
         .enumerate()
         .flat_map_iter(|(k, marks)| {
             let mut found = Vec::new();
-            let mut buf = [0usize; 1024];
-            for (b, block) in marks.chunks(buf.len()).enumerate() {
+            const BLOCK: usize = 1024;
+            let mut buf = [0usize; BLOCK];
+            for (b, block) in marks.chunks(BLOCK).enumerate() {
                 let mut n = 0;
                 for (i, m) in block.iter().enumerate() {
                     let (c, z) = unmark(m.load(Relaxed));
-                    buf[n] = k * piece + b * 1024 + i;
+                    buf[n] = k * piece + b * BLOCK + i;
                     n += usize::from(z != f32::INFINITY && z - floor[c] > check.max_height);
                 }
                 found.extend_from_slice(&buf[..n]);
