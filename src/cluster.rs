@@ -116,6 +116,10 @@ pub struct Dbscan {
     cell_start: Vec<u32>,
     /// Per cell: where its neighbours are.
     runs: Vec<Runs>,
+    /// The grid the points were sorted into.
+    grid: Grid,
+    /// Where border-only points may find a core (see [`NearCores`]).
+    near_cores: NearCores,
     /// Where packed cells' columns fit a dense table (see [`ColumnTable`]), its buffers.
     columns: ColumnTable,
     /// Per cell: its first core's sorted position (or [`NO_CORE`]), and whether all its cores
@@ -145,10 +149,34 @@ impl Dbscan {
         eps: f32,
         min_points: usize,
     ) -> Result<&[i32]> {
+        self.run_with_borders(features, &[], dim, eps, min_points)
+    }
+
+    /// Cluster `features` (`n × dim`) as [`Self::run`] does, then give each of the points
+    /// `border_only` (`m × dim`) the label a border point would get: the lowest-numbered
+    /// cluster with a core point within eps, or noise. Those points never count in a
+    /// neighbourhood and are never core, so they cannot join two clusters. Returns n + m
+    /// labels: `features`' in their order, then `border_only`'s.
+    pub fn run_with_borders(
+        &mut self,
+        features: &[f32],
+        border_only: &[f32],
+        dim: usize,
+        eps: f32,
+        min_points: usize,
+    ) -> Result<&[i32]> {
         check(features, dim, eps, min_points)?;
-        let n = features.len() / dim;
+        check(border_only, dim, eps, min_points).map_err(|e| match e {
+            Error::InvalidArgument(m) => Error::InvalidArgument(format!("border-only points: {m}")),
+            e => e,
+        })?;
+        let (n, m) = (features.len() / dim, border_only.len() / dim);
+        if n + m >= u32::MAX as usize {
+            return Err(Error::InvalidArgument("more than 2^32 − 2 points".into()));
+        }
         self.labels.clear();
         if n == 0 {
+            self.labels.resize(m, NOISE);
             return Ok(&self.labels);
         }
         self.sort(features, dim, eps);
@@ -157,10 +185,11 @@ impl Dbscan {
         self.union_cores(dim, eps * eps);
         self.number_clusters();
         self.attach_borders(dim, eps * eps);
-        self.labels.resize(n, NOISE);
+        self.labels.resize(n + m, NOISE);
         for (pos, &i) in self.index.iter().enumerate() {
             self.labels[i as usize] = self.sorted_labels[pos].load(Relaxed);
         }
+        self.attach_border_only(border_only, dim, eps * eps);
         Ok(&self.labels)
     }
 
@@ -170,15 +199,18 @@ impl Dbscan {
         // whatever the rounding of their coordinates.
         let side = eps as f64 * (1.0 + 1e-6) / REACH as f64;
         let axes = grid_axes(features, dim);
+        let grid = Grid {
+            axes: std::array::from_fn(|a| axes.get(a).copied()),
+            side,
+            ..Grid::default()
+        };
         self.coords.clear();
-        self.coords
-            .par_extend(features.par_chunks_exact(dim).enumerate().map(|(i, p)| {
-                let mut c = [0i64; 3];
-                for (ck, &k) in c.iter_mut().zip(&axes) {
-                    *ck = floor(p[k] as f64 / side);
-                }
-                (c, i as u32)
-            }));
+        self.coords.par_extend(
+            features
+                .par_chunks_exact(dim)
+                .enumerate()
+                .map(|(i, p)| (grid.cell(p), i as u32)),
+        );
         let (lo, hi) = self
             .coords
             .par_iter()
@@ -201,6 +233,14 @@ impl Dbscan {
                     )
                 },
             );
+        self.grid = Grid {
+            axes: std::array::from_fn(|a| axes.get(a).copied()),
+            side,
+            lo,
+            top: std::array::from_fn(|a| {
+                hi[a].saturating_sub(lo[a]).saturating_add(2 * REACH as i64)
+            }),
+        };
         // Each axis's field holds c − lo + REACH, in 0 ..= span + 2·REACH: a neighbour's cell,
         // up to REACH away, stays inside its field, so its key is this key plus an offset.
         let bits = [0, 1, 2].map(|a| {
@@ -610,23 +650,222 @@ impl Dbscan {
         (0..self.runs.len()).into_par_iter().for_each(|ci| {
             let (points, runs) = self.cell(ci);
             for i in points.filter(|&i| !self.core[i].load(Relaxed)) {
-                let p = self.point(dim, i);
-                let mut best = i32::MAX;
-                for &run in runs {
-                    for j in self.span(run) {
-                        if self.core[j].load(Relaxed) {
-                            let l = self.sorted_labels[j].load(Relaxed);
-                            if l < best && sq_dist(p, self.point(dim, j)) <= eps2 {
-                                best = l;
-                            }
-                        }
-                    }
-                }
-                if best != i32::MAX {
+                let cells = runs.iter().flat_map(|&(a, b)| a as usize..b as usize);
+                let best = self.lowest_label(self.point(dim, i), dim, eps2, cells);
+                if best != NOISE {
                     self.sorted_labels[i].store(best, Relaxed);
                 }
             }
         });
+    }
+
+    /// The label of each border-only point (see [`Self::run_with_borders`]) into `labels`
+    /// after the others'. Points in the caller's order often share a cell with the one before
+    /// (a scan line's neighbours): the cells with cores around a cell are looked up once for
+    /// such a stretch.
+    fn attach_border_only(&mut self, points: &[f32], dim: usize, eps2: f32) {
+        let n = self.index.len();
+        let mut labels = std::mem::take(&mut self.labels);
+        let mut near = std::mem::take(&mut self.near_cores);
+        near.build(self);
+        let (this, stride, near_ref) = (&*self, padded(dim), &near);
+        labels[n..]
+            .par_chunks_mut(256)
+            .zip(points.par_chunks(256 * dim))
+            .for_each(|(labels, points)| {
+                let (mut p, mut runs) = ([0f32; MAX_DIM], Runs::default());
+                let (mut last, mut with_cores) = (None, Vec::new());
+                for (l, q) in labels.iter_mut().zip(points.chunks_exact(dim)) {
+                    let cell = this.grid.cell(q);
+                    if !near_ref.is_near(cell) {
+                        *l = NOISE;
+                        continue;
+                    }
+                    if last != Some(cell) {
+                        last = Some(cell);
+                        this.runs_around(cell, &mut runs);
+                        with_cores.clear();
+                        with_cores.extend(
+                            runs.runs[..runs.len as usize]
+                                .iter()
+                                .flat_map(|&(a, b)| a as usize..b as usize)
+                                .filter(|&c| this.cell_state[c].0 != NO_CORE),
+                        );
+                    }
+                    p[..dim].copy_from_slice(q);
+                    *l = this.lowest_label(&p[..stride], dim, eps2, with_cores.iter().copied());
+                }
+            });
+        self.labels = labels;
+        self.near_cores = near;
+    }
+
+    /// The lowest cluster label among the core points within eps of `p` (padded) in `cells`,
+    /// or noise. Cells without cores are passed over, and so are those whose cores' box (see
+    /// [`Self::union_cores`]) lies more than eps from `p`.
+    fn lowest_label(
+        &self,
+        p: &[f32],
+        dim: usize,
+        eps2: f32,
+        cells: impl Iterator<Item = usize>,
+    ) -> i32 {
+        let stride = padded(dim);
+        let mut best = i32::MAX;
+        for c in cells {
+            let bx = self.cell_boxes[c * 2 * stride..(c + 1) * 2 * stride].split_at(stride);
+            if self.cell_state[c].0 == NO_CORE || box_gap2((p, p), bx) > eps2 {
+                continue;
+            }
+            for j in self.points_of(c) {
+                if self.core[j].load(Relaxed) {
+                    let l = self.sorted_labels[j].load(Relaxed);
+                    if l < best && sq_dist(p, self.point(dim, j)) <= eps2 {
+                        best = l;
+                    }
+                }
+            }
+        }
+        if best == i32::MAX {
+            NOISE
+        } else {
+            best
+        }
+    }
+
+    /// The runs of sorted cells within REACH of cell `c` on every grid axis (of any cell,
+    /// sorted or not), into `out`.
+    fn runs_around(&self, c: [i64; 3], out: &mut Runs) {
+        out.len = 0;
+        let r = REACH as i64;
+        let mut push = |a: usize, b: usize| {
+            if a < b {
+                out.runs[out.len as usize] = (a as u32, b as u32);
+                out.len += 1;
+            }
+        };
+        match &self.cells {
+            Cells::Packed { keys, shifts } => {
+                // The cell's fields (see `sort`); outside 0 ..= top on an axis, no sorted cell
+                // lies within REACH of it.
+                let g = &self.grid;
+                let f: [i64; 3] =
+                    std::array::from_fn(|a| c[a].saturating_sub(g.lo[a]).saturating_add(r));
+                if (0..3).any(|a| f[a] < 0 || f[a] > g.top[a]) {
+                    return;
+                }
+                let (z0, z1) = ((f[2] - r).max(0), (f[2] + r).min(g.top[2]));
+                let pack = |x: i64, y: i64, z: i64| {
+                    (x as u64) << shifts[0] | (y as u64) << shifts[1] | z as u64
+                };
+                for (dx, dy) in column_offsets() {
+                    let (x, y) = (f[0] + dx, f[1] + dy);
+                    if x < 0 || y < 0 || x > g.top[0] || y > g.top[1] {
+                        continue;
+                    }
+                    match self.columns.column(x as usize, y as usize) {
+                        Some(cells) => {
+                            let (mut a, mut b) = (cells.start, cells.start);
+                            for &key in &keys[cells] {
+                                let zk = fields(key, *shifts)[2] as i64;
+                                a += usize::from(zk < z0);
+                                b += usize::from(zk <= z1);
+                            }
+                            push(a, b);
+                        }
+                        None if self.columns.is_built() => {}
+                        None => push(
+                            keys.partition_point(|&k| k < pack(x, y, z0)),
+                            keys.partition_point(|&k| k <= pack(x, y, z1)),
+                        ),
+                    }
+                }
+            }
+            Cells::Wide(cells) => {
+                for (dx, dy) in column_offsets() {
+                    let (x, y) = (c[0].saturating_add(dx), c[1].saturating_add(dy));
+                    let (lo, hi) = (
+                        [x, y, c[2].saturating_sub(r)],
+                        [x, y, c[2].saturating_add(r)],
+                    );
+                    push(
+                        cells.partition_point(|k| *k < lo),
+                        cells.partition_point(|k| *k <= hi),
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// The columns of packed cells (their first two fields) that lie within REACH of a column
+/// with a core point, as a map over both fields: a border-only point outside them has no core
+/// within eps, and needs no look-up of its neighbour cells.
+#[derive(Debug, Default)]
+struct NearCores {
+    /// Per x field, per y field; empty where no map was made (any point may be near).
+    map: Vec<bool>,
+    y_len: usize,
+    lo: [i64; 2],
+}
+
+impl NearCores {
+    fn build(&mut self, d: &Dbscan) {
+        self.map.clear();
+        let Cells::Packed { keys, shifts } = &d.cells else {
+            return;
+        };
+        let (x_len, y_len) = (d.grid.top[0] as usize + 1, d.grid.top[1] as usize + 1);
+        if x_len.saturating_mul(y_len) > MAX_COLUMN_TABLE {
+            return;
+        }
+        self.map.resize(x_len * y_len, false);
+        self.y_len = y_len;
+        self.lo = [d.grid.lo[0] - REACH as i64, d.grid.lo[1] - REACH as i64];
+        for (&key, &(rep, _)) in keys.iter().zip(&d.cell_state) {
+            if rep == NO_CORE {
+                continue;
+            }
+            let [x, y, _] = fields(key, *shifts);
+            for xx in x - REACH..=x + REACH {
+                self.map[xx * y_len + y - REACH..=xx * y_len + y + REACH].fill(true);
+            }
+        }
+    }
+
+    /// Whether cell `c` may have a core within REACH cells.
+    #[inline]
+    fn is_near(&self, c: [i64; 3]) -> bool {
+        if self.map.is_empty() {
+            return true;
+        }
+        let (x, y) = (c[0].wrapping_sub(self.lo[0]), c[1].wrapping_sub(self.lo[1]));
+        (0..(self.map.len() / self.y_len) as i64).contains(&x)
+            && (0..self.y_len as i64).contains(&y)
+            && self.map[x as usize * self.y_len + y as usize]
+    }
+}
+
+/// The grid of a sort: its axes, its cells' side, and (for packed keys) where each axis's field
+/// starts and ends.
+#[derive(Clone, Copy, Debug, Default)]
+struct Grid {
+    /// The feature coordinates of the grid axes (None past the feature dimension).
+    axes: [Option<usize>; 3],
+    side: f64,
+    /// The lowest cell coordinate of the sorted points, per axis.
+    lo: [i64; 3],
+    /// The highest field value of a cell within REACH of a sorted one, per axis: its span
+    /// plus 2·REACH.
+    top: [i64; 3],
+}
+
+impl Grid {
+    /// The cell of a point (its coordinates on the grid axes, 0 on the missing ones).
+    #[inline]
+    fn cell(&self, p: &[f32]) -> [i64; 3] {
+        self.axes
+            .map(|k| k.map_or(0, |k| floor(p[k] as f64 / self.side)))
     }
 }
 
@@ -869,6 +1108,21 @@ impl ColumnTable {
         true
     }
 
+    /// Whether the last [`Self::build`] filled the table.
+    fn is_built(&self) -> bool {
+        !self.table.is_empty()
+    }
+
+    /// The sorted cells of the column at fields (x, y), where the table is built and holds
+    /// that place (an empty range for a place without cells).
+    fn column(&self, x: usize, y: usize) -> Option<std::ops::Range<usize>> {
+        if !self.is_built() || y >= self.y_len {
+            return None;
+        }
+        let c = *self.table.get(x * self.y_len + y)? as usize;
+        Some(self.start[c] as usize..self.start[c + 1] as usize)
+    }
+
     /// [`find_runs`] by look-ups in the table: the same runs in the same order.
     fn find_runs(&self, keys: &[u64], shifts: [u32; 3], out: &mut [Runs]) {
         let columns: Vec<(i64, i64)> = column_offsets().collect();
@@ -1002,6 +1256,42 @@ mod tests {
         labels
     }
 
+    /// [`reference`] on `features`, then each of `border_only` labelled by the lowest label
+    /// among the core points of `features` within eps (noise where none is).
+    fn reference_with_borders(
+        features: &[f32],
+        border_only: &[f32],
+        dim: usize,
+        eps: f32,
+        min_points: usize,
+    ) -> Vec<i32> {
+        let mut labels = reference(features, dim, eps, min_points);
+        let d2 =
+            |a: &[f32], b: &[f32]| -> f32 { a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum() };
+        let rows: Vec<&[f32]> = features.chunks_exact(dim).collect();
+        let core: Vec<bool> = rows
+            .iter()
+            .map(|p| rows.iter().filter(|q| d2(p, q) <= eps * eps).count() >= min_points)
+            .collect();
+        for q in border_only.chunks_exact(dim) {
+            let best = (0..rows.len())
+                .filter(|&j| core[j] && d2(q, rows[j]) <= eps * eps)
+                .map(|j| labels[j])
+                .min();
+            labels.push(best.unwrap_or(NOISE));
+        }
+        labels
+    }
+
+    /// Every third point of `f` (`dim` wide) moved to a second list.
+    fn every_third(f: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+        let (mut main, mut third) = (Vec::new(), Vec::new());
+        for (i, p) in f.chunks_exact(dim).enumerate() {
+            if i % 3 == 2 { &mut third } else { &mut main }.extend_from_slice(p);
+        }
+        (main, third)
+    }
+
     fn lcg(seed: &mut u64) -> f32 {
         *seed = seed
             .wrapping_mul(6364136223846793005)
@@ -1057,6 +1347,18 @@ mod tests {
             );
             // Both ways to the neighbour runs are taken.
             assert_eq!(reused.columns.table.is_empty(), far, "dim {dim}");
+            // A third of the points only as borders: neither counted nor core.
+            let (main, third) = every_third(&f, dim);
+            let want = reference_with_borders(&main, &third, dim, eps, minp);
+            let got = reused
+                .run_with_borders(&main, &third, dim, eps, minp)
+                .unwrap();
+            assert_eq!(got, &want[..], "dim {dim}, border-only");
+            let extra = &got[main.len() / dim..];
+            assert!(
+                extra.contains(&NOISE) && extra.iter().any(|&l| l > 0),
+                "dim {dim}: border-only degenerate"
+            );
         }
     }
 
@@ -1139,6 +1441,44 @@ mod tests {
         let got = dbscan(&f, 3, 0.05, 4).unwrap();
         assert_eq!(got, reference(&f, 3, 0.05, 4));
         assert!(got.contains(&NOISE) && got.iter().any(|&l| l > 4));
+        let (main, third) = every_third(&f, 3);
+        let mut d = Dbscan::default();
+        let got = d
+            .run_with_borders(&main, &third, 3, 0.05, 4)
+            .unwrap()
+            .to_vec();
+        assert!(matches!(d.cells, Cells::Wide(_)));
+        assert_eq!(got, reference_with_borders(&main, &third, 3, 0.05, 4));
+    }
+
+    #[test]
+    fn border_only_points_never_join_two_clusters() {
+        // Two rows of points 0.1 apart, 0.5 from each other; the gap is bridged by points 0.1
+        // apart that may only be borders: the rows stay two clusters, and the bridge's points
+        // join the nearer row's, or none in the middle.
+        let row = |x0: f32| (0..6).flat_map(move |i| [x0 + 0.1 * i as f32, 0.0]);
+        let rows: Vec<f32> = row(0.0).chain(row(1.0)).collect();
+        let bridge: Vec<f32> = (0..4).flat_map(|i| [0.6 + 0.1 * i as f32, 0.0]).collect();
+        let mut d = Dbscan::default();
+        let got = d
+            .run_with_borders(&rows, &bridge, 2, 0.15, 2)
+            .unwrap()
+            .to_vec();
+        assert_eq!(&got[..12], &[0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1]);
+        assert_eq!(&got[12..], &[0, NOISE, NOISE, 1]);
+        // As ordinary points, the bridge joins them.
+        let all = [rows.clone(), bridge.clone()].concat();
+        assert!(dbscan(&all, 2, 0.15, 2).unwrap().iter().all(|&l| l == 0));
+        // Border-only points beside no points at all, and bad ones, refused by name.
+        assert_eq!(
+            d.run_with_borders(&[], &bridge, 2, 0.15, 2).unwrap(),
+            &[NOISE; 4]
+        );
+        let err = d
+            .run_with_borders(&rows, &[0.0, f32::NAN], 2, 0.15, 2)
+            .unwrap_err();
+        assert!(err.to_string().contains("border-only points"), "{err}");
+        assert_eq!(d.run(&rows, 2, 0.15, 2).unwrap().len(), 12);
     }
 
     #[test]
