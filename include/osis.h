@@ -170,11 +170,18 @@ typedef struct {
    * ground classes (its config's `ground_gate.classes`) but that lies more than this height
    * (m, ≥ 0) above the lowest such point of its 2 m ground cell competes again without
    * them. `INFINITY`: no gate, as in the paper. Negative: the model's setting. A height on
-   * a model without a ground gate is refused (the classes are the model's to name). The
-   * last field so far: a struct from an older header, which ends before a field, is still
-   * accepted (the fields it lacks take their defaults).
+   * a model without a ground gate is refused (the classes are the model's to name).
    */
   double ground_height;
+  /**
+   * The ground removal (not in the paper): unknown points less than this height (m, ≥ 0)
+   * above the lowest point of their 2 m ground cell are ground; DBSCAN does not cluster
+   * them, and each joins a cluster only as a border point would (or none). 0: every unknown
+   * point is clustered, as in the paper. Negative: the model's setting. The last field so
+   * far: a struct from an older header, which ends before a field, is still accepted (the
+   * fields it lacks take their defaults).
+   */
+  double ground_removal;
 } osis_options;
 
 /**

@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
-use crate::config::GROUND_CELL;
 use crate::decode::{Anchor, Prototype};
+use crate::ground::GroundGrid;
 use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
@@ -643,7 +643,6 @@ fn one_pass(
     if let Some(g) = ground {
         assert!(g.marks.len() >= points.len(), "a ground mark per point");
     }
-    let grid = ground.map(GroundCheck::grid);
     let Step {
         dim,
         things,
@@ -795,10 +794,10 @@ fn one_pass(
                     o.unknown_prob = (o.assignment == Assignment::Unknown).then(|| u[l] / denom[l]);
                 }
             }
-            if let (Some(g), Some(grid)) = (ground, grid) {
+            if let Some(g) = ground {
                 let marks = &g.marks[c * CHUNK..c * CHUNK + pts.len()];
                 for ((m, p), a) in marks.iter().zip(pts).zip(out.iter()) {
-                    m.store(g.mark(p, a, grid), Relaxed);
+                    m.store(g.mark(p, a), Relaxed);
                 }
             }
         });
@@ -811,9 +810,8 @@ pub struct GroundCheck<'a> {
     pub ground: &'a [bool],
     /// See [`crate::config::GroundGate::max_height`].
     pub max_height: f32,
-    /// The region's x and y ranges, which hold every point.
-    pub x: [f32; 2],
-    pub y: [f32; 2],
+    /// The squares over the region, which holds every point.
+    pub grid: GroundGrid,
     /// Scratch of at least one entry per point, kept by the caller from frame to frame: the
     /// first pass marks each point with its square and, if it went to a ground class, its
     /// height, while the point is still in cache.
@@ -821,28 +819,16 @@ pub struct GroundCheck<'a> {
 }
 
 impl GroundCheck<'_> {
-    /// Squares of the ground grid along x and y.
-    fn grid(&self) -> (usize, usize) {
-        let n = |r: [f32; 2]| (((r[1] - r[0]) / GROUND_CELL).ceil() as usize).max(1);
-        (n(self.x), n(self.y))
-    }
-
     /// A point's mark: its square (low half) and, if it went to a ground class, its height
-    /// (high half; +∞ if not). Points lie inside the region; the
-    /// clamp keeps a rounding at an edge inside the grid. (Through i32: converted to usize,
-    /// the floor's loop ran 1.5 times as long.)
+    /// (high half; +∞ if not).
     #[inline]
-    fn mark(&self, p: &[f32; 3], a: &Association, (nx, ny): (usize, usize)) -> u64 {
-        let c = |v: f32, r: [f32; 2], n: usize| {
-            (((v - r[0]) * (1.0 / GROUND_CELL)) as i32).clamp(0, n as i32 - 1) as u32
-        };
-        let cell = c(p[1], self.y, ny) * nx as u32 + c(p[0], self.x, nx);
+    fn mark(&self, p: &[f32; 3], a: &Association) -> u64 {
         let ground = match a.assignment {
             Assignment::Stuff(s) => self.ground.get(s as usize).copied().unwrap_or(false),
             _ => false,
         };
         let z = if ground { p[2] } else { f32::INFINITY };
-        u64::from(z.to_bits()) << 32 | u64::from(cell)
+        u64::from(z.to_bits()) << 32 | u64::from(self.grid.square(p))
     }
 }
 
@@ -853,7 +839,7 @@ fn unmark(m: u64) -> (usize, f32) {
 }
 
 /// Points the first pass put on a ground class are checked against the ground under them:
-/// the lowest point put on a ground class within the same [`GROUND_CELL`] square. One that
+/// the lowest point put on a ground class within the same [`crate::config::GROUND_CELL`] square. One that
 /// lies more than `max_height` above it is associated again without the ground classes (its
 /// U probability too), and goes to a thing, another stuff class or U.
 ///
@@ -871,7 +857,7 @@ fn gate_ground(
     let dim = step.dim;
     assert_eq!(check.ground.len(), stuff.len());
     assert_eq!(out.len(), points.len());
-    let (nx, ny) = check.grid();
+    let squares = check.grid.len();
     let marks = &check.marks[..points.len()];
     // The lowest ground point of each square: a grid per piece of the marks on the pool, then
     // the pieces' minima. Neighbouring points often share a square: the even and the odd
@@ -880,8 +866,8 @@ fn gate_ground(
     let floor = marks
         .par_chunks(piece)
         .map(|marks| {
-            let mut g = vec![f32::INFINITY; 2 * nx * ny];
-            let (even, odd) = g.split_at_mut(nx * ny);
+            let mut g = vec![f32::INFINITY; 2 * squares];
+            let (even, odd) = g.split_at_mut(squares);
             for pair in marks.chunks(2) {
                 let (c, z) = unmark(pair[0].load(Relaxed));
                 even[c] = even[c].min(z);
@@ -896,7 +882,7 @@ fn gate_ground(
                 .collect::<Vec<f32>>()
         })
         .reduce(
-            || vec![f32::INFINITY; nx * ny],
+            || vec![f32::INFINITY; squares],
             |mut a, b| {
                 for (x, y) in a.iter_mut().zip(b) {
                     *x = x.min(y);
@@ -1387,8 +1373,7 @@ mod tests {
         let check = GroundCheck {
             ground: &[false, true, false],
             max_height: 0.1,
-            x: [-4.0, 8.0],
-            y: [-4.0, 8.0],
+            grid: GroundGrid::new([-4.0, 8.0], [-4.0, 8.0]),
             marks: &marks,
         };
         let out = run(Some(&check));
@@ -1448,8 +1433,7 @@ mod tests {
         let check = GroundCheck {
             ground: &[false, true, false],
             max_height: h,
-            x: [-30.0, 30.0],
-            y: [-30.0, 30.0],
+            grid: GroundGrid::new([-30.0, 30.0], [-30.0, 30.0]),
             marks: &marks,
         };
         let mut got = Vec::new();

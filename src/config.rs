@@ -91,6 +91,12 @@ pub struct InferenceConfig {
     /// again without the ground classes. None: as in the paper.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_gate: Option<GroundGate>,
+    /// Ground removal (not in the paper): where set, the unknown points that lie less than this
+    /// height (m) above the lowest point of their [`GROUND_CELL`] square are ground, not an
+    /// object: they stay unknown but join no cluster. None: every unknown point is clustered,
+    /// as in the paper (whose data has every kind of ground as a known stuff class).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_removal: Option<f32>,
     /// β of eq. (2): weight of the 3D distance against the embedding distance in DBSCAN.
     pub beta: f32,
     /// DBSCAN radius in the combined space of eq. (2).
@@ -112,8 +118,9 @@ pub struct GroundGate {
     pub max_height: f32,
 }
 
-/// Edge (m) of the BEV squares over which the ground gate takes the ground's height: the one of
-/// 1, 2 and 4 m that scored best on `val` (`docs/results.md`).
+/// Edge (m) of the BEV squares over which the ground gate and the ground removal take the
+/// ground's height: the one of 1, 2 and 4 m that scored best for the gate on `val`
+/// (`docs/results.md`).
 pub const GROUND_CELL: f32 = 2.0;
 
 impl InferenceConfig {
@@ -199,6 +206,12 @@ impl InferenceConfig {
             .filter(|m| !(m.is_finite() && *m >= 0.0))
         {
             return bad(format!("thing_box_margin must be finite and ≥ 0, got {m}"));
+        }
+        if let Some(h) = self
+            .ground_removal
+            .filter(|h| !(h.is_finite() && *h >= 0.0))
+        {
+            return bad(format!("ground_removal must be finite and ≥ 0, got {h}"));
         }
         if let Some(g) = &self.ground_gate {
             if !(g.max_height.is_finite() && g.max_height >= 0.0) {
@@ -311,6 +324,7 @@ impl ModelConfig {
                 k_nearest: 4,
                 thing_box_margin: None,
                 ground_gate: None,
+                ground_removal: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -354,6 +368,7 @@ impl ModelConfig {
                 k_nearest: 4,
                 thing_box_margin: None,
                 ground_gate: None,
+                ground_removal: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -393,6 +408,7 @@ impl ModelConfig {
                 k_nearest: 4,
                 thing_box_margin: None,
                 ground_gate: None,
+                ground_removal: None,
                 beta: 0.5,
                 dbscan_eps: 0.8,
                 dbscan_min_points: 3,
@@ -601,6 +617,21 @@ mod tests {
             c.inference.ground_gate = Some(bad);
             let e = c.validate().unwrap_err().to_string();
             assert!(e.contains(want), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_ground_removal_is_a_height() {
+        let mut c = ModelConfig::default_preset();
+        // Files written before the field existed have none.
+        assert!(!c.to_json().contains("ground_removal"));
+        c.inference.ground_removal = Some(0.25);
+        c.validate().unwrap();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        for bad in [-0.1, f32::NAN, f32::INFINITY] {
+            c.inference.ground_removal = Some(bad);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("ground_removal"), "{e}");
         }
     }
 

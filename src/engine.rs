@@ -15,6 +15,7 @@ use crate::cluster::{Dbscan, NOISE};
 use crate::config::{ClassKind, InferenceConfig, ModelConfig};
 use crate::decode::{self, Anchor, Prototype};
 use crate::error::{Error, Result};
+use crate::ground::{Floor, GroundGrid};
 use crate::network::{Network, Workspace};
 use crate::result::{Box3, Instance, Segmentation, Timings, CLASS_IGNORED, CLASS_UNKNOWN};
 use crate::sweep::{History, PushReport, Sweep};
@@ -138,8 +139,14 @@ struct Frame {
     assoc: Vec<Association>,
     /// The ground gate's mark of each point (see [`GroundCheck::marks`]).
     ground_marks: Vec<AtomicU64>,
-    /// Indices (into `pts`) of the unknown points and their eq. (2) features.
+    /// The ground under the region's points, for the ground removal.
+    floor: Floor,
+    /// Indices (into `pts`) of the unknown points (those DBSCAN clusters, then those the
+    /// ground removal lets only join a cluster) and their eq. (2) features.
     unknown: Vec<u32>,
+    /// The ground removal's unknown points, and how many of each chunk the filter kept.
+    ground: Vec<u32>,
+    kept_ground: Vec<usize>,
     features: Vec<f32>,
 }
 
@@ -393,8 +400,7 @@ impl Session {
         let check = inf.ground_gate.as_ref().map(|gate| GroundCheck {
             ground: &ground,
             max_height: gate.max_height,
-            x: cfg.roi.x,
-            y: cfg.roi.y,
+            grid: GroundGrid::of(&cfg.roi),
             marks: &fr.ground_marks,
         });
         associate(
@@ -411,24 +417,50 @@ impl Session {
         let t_assoc = Instant::now();
 
         // 5. Open-set: DBSCAN of the unknown points over eq. (2), then the result.
-        // The unknown points, found in chunks on the pool as the region's points were.
-        fr.unknown.resize(fr.pts.len(), 0);
-        fr.kept.clear();
-        fr.kept.par_extend(
-            fr.unknown
-                .par_chunks_mut(CHUNK)
-                .zip(fr.assoc.par_chunks(CHUNK))
-                .enumerate()
-                .map(|(c, (out, assoc))| {
-                    let mut kept = 0;
-                    for (i, a) in assoc.iter().enumerate() {
-                        out[kept] = (c * CHUNK + i) as u32;
-                        kept += usize::from(a.assignment == Assignment::Unknown);
+        // The unknown points, found in chunks on the pool as the region's points were; with
+        // the ground removal, those close above the ground in a list of their own.
+        let grid = GroundGrid::of(&cfg.roi);
+        if inf.ground_removal.is_some() {
+            fr.floor.measure(&grid, &fr.pts);
+        }
+        let n = fr.pts.len();
+        fr.unknown.resize(n, 0);
+        fr.ground.resize(n, 0);
+        let (floor, pts) = (&fr.floor, &fr.pts);
+        fr.unknown
+            .par_chunks_mut(CHUNK)
+            .zip(fr.ground.par_chunks_mut(CHUNK))
+            .zip(fr.assoc.par_chunks(CHUNK))
+            .zip(pts.par_chunks(CHUNK))
+            .enumerate()
+            .map(|(c, (((out, ground), assoc), pts))| {
+                let (mut kept, mut low) = (0, 0);
+                match inf.ground_removal {
+                    None => {
+                        for (i, a) in assoc.iter().enumerate() {
+                            out[kept] = (c * CHUNK + i) as u32;
+                            kept += usize::from(a.assignment == Assignment::Unknown);
+                        }
                     }
-                    kept
-                }),
-        );
+                    Some(h) => {
+                        for (i, (a, p)) in assoc.iter().zip(pts).enumerate() {
+                            let unknown = a.assignment == Assignment::Unknown;
+                            let near = floor.near(&grid, p, h);
+                            out[kept] = (c * CHUNK + i) as u32;
+                            ground[low] = (c * CHUNK + i) as u32;
+                            kept += usize::from(unknown & !near);
+                            low += usize::from(unknown & near);
+                        }
+                    }
+                }
+                (kept, low)
+            })
+            .unzip_into_vecs(&mut fr.kept, &mut fr.kept_ground);
         close_up(&mut fr.unknown, CHUNK, &fr.kept);
+        close_up(&mut fr.ground, CHUNK, &fr.kept_ground);
+        // DBSCAN clusters the first `clustered`; the ground ones only join a cluster.
+        let clustered = fr.unknown.len();
+        fr.unknown.extend_from_slice(&fr.ground);
         let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
         // Every value is written below: the buffer is only sized, with room to spare when it
         // grows (sized exactly, it grew again in the next frame with a few more points).
@@ -460,7 +492,16 @@ impl Session {
         let fr = &*fr;
         let dbscan = &mut self.dbscan;
         let (labels, mut seg) = rayon::join(
-            || dbscan.run(&fr.features, 3 + f, inf.dbscan_eps, inf.dbscan_min_points),
+            || {
+                let (objects, ground) = fr.features.split_at(clustered * (3 + f));
+                dbscan.run_with_borders(
+                    objects,
+                    ground,
+                    3 + f,
+                    inf.dbscan_eps,
+                    inf.dbscan_min_points,
+                )
+            },
             || assemble_things(cfg, newest.num_input, &fr.pts, &fr.idx, &anchors, &fr.assoc),
         );
         add_unknown_instances(

@@ -48,6 +48,7 @@ pub mod network;
 pub mod decode;
 
 pub mod associate;
+pub mod ground;
 
 pub mod cluster;
 

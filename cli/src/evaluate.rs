@@ -66,6 +66,11 @@ struct GroundArgs {
     /// where the model has none).
     #[arg(long, value_delimiter = ',')]
     ground_classes: Option<Vec<String>>,
+    /// Override the ground removal: unknown points less than this height (m) above the lowest
+    /// point of their 2 m square join no unknown cluster; `off` for none, as in the paper
+    /// (methods that use the model).
+    #[arg(long, value_parser = parse_metres)]
+    ground_removal: Option<Metres>,
 }
 
 impl GroundArgs {
@@ -153,6 +158,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         nms_iou_threshold: args.nms_iou,
         thing_box_margin: args.box_margin.map(|m| m.0),
         ground_gate: args.ground.gate(model.as_deref())?,
+        ground_removal: args.ground.ground_removal.map(|m| m.0),
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(
@@ -232,6 +238,7 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         k_nearest: args.k_nearest,
         thing_box_margin: args.box_margin.map(|m| m.0),
         ground_gate: args.ground.gate(Some(&model))?,
+        ground_removal: args.ground.ground_removal.map(|m| m.0),
         ..Overrides::default()
     };
     let report = osis_eval::tune::tune_thresholds(
@@ -282,6 +289,10 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
             g.max_height
         ),
         None => println!("ground gate: off"),
+    }
+    match report.ground_removal {
+        Some(h) => println!("ground removal: unknown points less than {h} m above the ground"),
+        None => println!("ground removal: off"),
     }
     weights.config.inference = fixed.apply(weights.config.inference.clone());
     weights.config.inference.class_score_thresholds = report.picked.clone();

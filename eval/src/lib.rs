@@ -10,9 +10,10 @@ use std::sync::Arc;
 
 use osis::config::{GroundGate, InferenceConfig};
 use osis::dataset::{Dataset, Group};
+use osis::ground::{Floor, GroundGrid};
 use osis::io::{pack_label, write_labels};
 use osis::rng::SplitMix64;
-use osis::{dbscan, Error, Model, Result, Session, CLASS_IGNORED, CLASS_UNKNOWN};
+use osis::{dbscan, Dbscan, Error, Model, Result, Session, CLASS_IGNORED, CLASS_UNKNOWN};
 
 /// How predictions are made.
 #[derive(Clone, Debug, PartialEq)]
@@ -150,14 +151,16 @@ pub fn euclid(points: &[[f32; 3]], p: &EuclidParams) -> (Vec<bool>, Vec<i32>) {
 }
 
 /// The oracle study on one sweep: ground-truth known points keep their ground-truth labels;
-/// the other points the model segmented are clustered by DBSCAN on the chosen features, and
-/// clusters of at least `min_unknown_points` become unknown instances.
+/// the other points the model segmented are clustered by DBSCAN on the chosen features (with
+/// the session's ground removal, if it has one), and clusters of at least
+/// `min_unknown_points` become unknown instances.
 fn oracle(
     table: &osis::dataset::ClassTable,
     gt: &[u32],
     cloud: &osis::io::PointCloud,
     seg: &osis::Segmentation,
     inf: &osis::InferenceConfig,
+    roi: &osis::config::Roi,
     features: OracleFeatures,
 ) -> Result<Vec<u32>> {
     let emb = seg
@@ -171,20 +174,46 @@ fn oracle(
         OracleFeatures::Both(b) => b.unwrap_or(inf.beta),
     };
     let (sb, se) = (beta.sqrt(), (1.0 - beta).sqrt());
+    // The model's ground removal as in a session: the floor under the region's points, and
+    // the low ones only joining clusters.
+    let grid = GroundGrid::of(roi);
+    let mut floor = Floor::default();
+    let region: Vec<[f32; 3]> = cloud
+        .xyz()
+        .zip(&seg.class_ids)
+        .filter(|(_, &c)| c != CLASS_IGNORED)
+        .map(|(p, _)| p)
+        .collect();
+    floor.measure(&grid, &region);
+    let low = |p: &[f32; 3]| inf.ground_removal.is_some_and(|h| floor.near(&grid, p, h));
     let mut out = vec![0u32; gt.len()];
-    let mut rest = Vec::new();
-    let mut feats = Vec::new();
+    let (mut rest, mut rest_low) = (Vec::new(), Vec::new());
+    let (mut feats, mut feats_low) = (Vec::new(), Vec::new());
     for (i, (p, &g)) in cloud.xyz().zip(gt).enumerate() {
         let group = table.group(g & 0xFFFF);
         if matches!(group, Group::Thing | Group::Stuff) {
             out[i] = g;
         } else if group != Group::Void && seg.class_ids[i] != CLASS_IGNORED {
+            let (rest, feats) = if low(&p) {
+                (&mut rest_low, &mut feats_low)
+            } else {
+                (&mut rest, &mut feats)
+            };
             rest.push(i);
             feats.extend(p.iter().map(|v| v * sb));
             feats.extend(emb[i * f..(i + 1) * f].iter().map(|v| v * se));
         }
     }
-    let labels = dbscan(&feats, 3 + f, inf.dbscan_eps, inf.dbscan_min_points)?;
+    rest.extend(rest_low);
+    let labels = Dbscan::default()
+        .run_with_borders(
+            &feats,
+            &feats_low,
+            3 + f,
+            inf.dbscan_eps,
+            inf.dbscan_min_points,
+        )?
+        .to_vec();
     let mut sizes = std::collections::HashMap::new();
     for &l in &labels {
         *sizes.entry(l).or_insert(0usize) += 1;
@@ -223,6 +252,8 @@ pub struct Overrides {
     pub thing_box_margin: Option<Option<f32>>,
     /// The ground gate (Some(None): no gate).
     pub ground_gate: Option<Option<GroundGate>>,
+    /// The ground removal's height (Some(None): none).
+    pub ground_removal: Option<Option<f32>>,
 }
 
 impl Overrides {
@@ -248,6 +279,9 @@ impl Overrides {
         }
         if let Some(g) = &self.ground_gate {
             inf.ground_gate = g.clone();
+        }
+        if let Some(h) = self.ground_removal {
+            inf.ground_removal = h;
         }
         inf
     }
@@ -325,6 +359,7 @@ pub fn predict(
                         &frame.points,
                         &seg,
                         s.inference(),
+                        &s.model().config().roi,
                         *features,
                     )?
                 }
@@ -489,6 +524,7 @@ mod tests {
                 kept.k_nearest,
                 kept.nms_iou_threshold,
                 kept.thing_box_margin,
+                kept.ground_removal,
                 &kept.ground_gate,
                 &kept.class_score_thresholds
             ),
@@ -498,6 +534,7 @@ mod tests {
                 base.k_nearest,
                 base.nms_iou_threshold,
                 base.thing_box_margin,
+                base.ground_removal,
                 &base.ground_gate,
                 &base.class_score_thresholds
             )
@@ -513,9 +550,11 @@ mod tests {
                 classes: vec!["road".into()],
                 max_height: 0.1,
             })),
+            ground_removal: Some(Some(0.25)),
         };
         let inf = o.apply(base.clone());
         assert_eq!(inf.ground_gate.as_ref().map(|g| g.max_height), Some(0.1));
+        assert_eq!(inf.ground_removal, Some(0.25));
         assert_eq!(
             (
                 inf.score_threshold,
@@ -538,6 +577,11 @@ mod tests {
             ..Overrides::default()
         };
         assert_eq!(off.apply(inf.clone()).ground_gate, None);
+        let off = Overrides {
+            ground_removal: Some(None),
+            ..Overrides::default()
+        };
+        assert_eq!(off.apply(inf.clone()).ground_removal, None);
         // One τ for all replaces the per-class ones; the rest stays.
         assert!(inf.class_score_thresholds.is_empty());
         assert_eq!(inf.beta, base.beta);
@@ -580,6 +624,13 @@ mod tests {
                     ..Overrides::default()
                 },
                 "ground_gate.max_height",
+            ),
+            (
+                Overrides {
+                    ground_removal: Some(Some(-0.1)),
+                    ..Overrides::default()
+                },
+                "ground_removal",
             ),
         ] {
             let e = bad.apply(base.clone()).validate().unwrap_err().to_string();

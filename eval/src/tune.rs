@@ -33,10 +33,14 @@ pub struct TuneReport {
     /// How many of the nearest thing anchors each point was scored against.
     pub k_nearest: usize,
     /// The box gate's margin while tuning (None: no gate).
+    #[serde(serialize_with = "shortest_opt")]
     pub thing_box_margin: Option<f32>,
     /// The ground gate while tuning (None: no gate).
     #[serde(serialize_with = "shortest_gate")]
     pub ground_gate: Option<GroundGate>,
+    /// The ground removal's height while tuning (None: none).
+    #[serde(serialize_with = "shortest_opt")]
+    pub ground_removal: Option<f32>,
 }
 
 /// An f32 as the f64 of its shortest decimal form (0.9995, not 0.9994999766349792), which is
@@ -55,6 +59,14 @@ fn shortest<S: serde::Serializer>(v: &[f32], s: S) -> std::result::Result<S::Ok,
         seq.serialize_element(&short(x))?;
     }
     seq.end()
+}
+
+/// An optional f32 as its shortest decimal form.
+fn shortest_opt<S: serde::Serializer>(
+    v: &Option<f32>,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    v.map(short).serialize(s)
 }
 
 /// A ground gate with its height in its shortest decimal form.
@@ -155,5 +167,6 @@ pub fn tune_thresholds(
         k_nearest: tuned.k_nearest,
         thing_box_margin: tuned.thing_box_margin,
         ground_gate: tuned.ground_gate.clone(),
+        ground_removal: tuned.ground_removal,
     })
 }

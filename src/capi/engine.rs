@@ -47,10 +47,15 @@ pub struct osis_options {
     /// ground classes (its config's `ground_gate.classes`) but that lies more than this height
     /// (m, ≥ 0) above the lowest such point of its 2 m ground cell competes again without
     /// them. `INFINITY`: no gate, as in the paper. Negative: the model's setting. A height on
-    /// a model without a ground gate is refused (the classes are the model's to name). The
-    /// last field so far: a struct from an older header, which ends before a field, is still
-    /// accepted (the fields it lacks take their defaults).
+    /// a model without a ground gate is refused (the classes are the model's to name).
     pub ground_height: f64,
+    /// The ground removal (not in the paper): unknown points less than this height (m, ≥ 0)
+    /// above the lowest point of their 2 m ground cell are ground; DBSCAN does not cluster
+    /// them, and each joins a cluster only as a border point would (or none). 0: every unknown
+    /// point is clustered, as in the paper. Negative: the model's setting. The last field so
+    /// far: a struct from an older header, which ends before a field, is still accepted (the
+    /// fields it lacks take their defaults).
+    pub ground_removal: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -103,6 +108,7 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     threads: -1,
     thing_box_margin: -1.0,
     ground_height: -1.0,
+    ground_removal: -1.0,
 };
 
 /// Size of the options struct before `thing_box_margin` (the one with `threads` last).
@@ -111,6 +117,9 @@ const OPTIONS_V0_2_SIZE: usize = std::mem::offset_of!(osis_options, thing_box_ma
 /// Size of the options struct before `ground_height` (the one with `thing_box_margin` last).
 #[cfg(test)]
 const OPTIONS_V0_3_SIZE: usize = std::mem::offset_of!(osis_options, ground_height);
+/// Size of the options struct before `ground_removal` (the one with `ground_height` last).
+#[cfg(test)]
+const OPTIONS_V0_4_SIZE: usize = std::mem::offset_of!(osis_options, ground_removal);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -209,6 +218,11 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
                 )))
             }
         }
+    }
+    // As `real`, with 0 for none; a height too large for a float is refused as infinite.
+    let v = o.ground_removal;
+    if v.is_nan() || v >= 0.0 {
+        inf.ground_removal = (v != 0.0).then_some(v as f32);
     }
     inf.validate().map_err(|e| {
         Error::InvalidArgument(format!(
@@ -599,6 +613,7 @@ mod tests {
             classes: vec!["road".into()],
             max_height: 0.1,
         });
+        cfg.inference.ground_removal = Some(0.25);
         let m = Model::from_weights(&crate::weights::Weights::random(&cfg, 1).unwrap()).unwrap();
         let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
         unsafe { osis_options_default(o.as_mut_ptr()) };
@@ -679,6 +694,22 @@ mod tests {
         assert_eq!(height(&m, &o), Some((road(), 0.1)));
         o.struct_size = std::mem::size_of::<osis_options>();
         o.ground_height = -1.0;
+        // The ground removal: a height, none (0), or the model's (negative); NaN, ∞ and a
+        // float's overflow refused by name; the struct before it keeps the model's.
+        let removal = |o: &osis_options| apply_options(&m, o).unwrap().inference.ground_removal;
+        for (v, want) in [(0.3, Some(0.3)), (0.0, None), (-1.0, Some(0.25))] {
+            o.ground_removal = v;
+            assert_eq!(removal(&o), want, "{v}");
+        }
+        for bad in [f64::NAN, f64::INFINITY, 1e300] {
+            o.ground_removal = bad;
+            assert!(refused(&m, &o, "ground_removal"));
+        }
+        o.ground_removal = 0.0;
+        o.struct_size = OPTIONS_V0_4_SIZE;
+        assert_eq!(removal(&o), Some(0.25));
+        o.struct_size = std::mem::size_of::<osis_options>();
+        o.ground_removal = -1.0;
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();

@@ -174,9 +174,13 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.ground_height = 0.1; /* this model has no ground gate to set a height for */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_height");
     osis_options_default(&o);
+    o.ground_removal = INFINITY; /* a height, or 0 for none */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_removal");
+    osis_options_default(&o);
     o.k_nearest = 2;
     o.thing_box_margin = INFINITY; /* no box gate, as in the paper */
     o.ground_height = INFINITY;    /* no ground gate */
+    o.ground_removal = 0.25;       /* unknown points within 0.25 m of the ground join no cluster alone */
     CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
     osis_free(e2);
     /* an older header's struct ends before `threads` and is still accepted */

@@ -58,6 +58,7 @@ class _Options(ctypes.Structure):
         ("threads", ctypes.c_int32),
         ("thing_box_margin", ctypes.c_double),
         ("ground_height", ctypes.c_double),
+        ("ground_removal", ctypes.c_double),
     ]
 
 

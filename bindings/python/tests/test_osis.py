@@ -74,6 +74,12 @@ def test_bad_input_raises_with_code_and_engine_survives():
         osis.Engine(WEIGHTS, ground_height=0.1)
     assert "ground_height" in e.value.message
     osis.Engine(WEIGHTS, ground_height=float("inf"), thing_box_margin=float("inf"))
+    # The ground removal: a height, or 0 for none; an infinite one is refused by name.
+    osis.Engine(WEIGHTS, ground_removal=0.25)
+    osis.Engine(WEIGHTS, ground_removal=0.0)
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, ground_removal=float("inf"))
+    assert "ground_removal" in e.value.message
     with pytest.raises(osis.OsisError) as e:
         osis.Model(data=b"not a weights file at all")
     assert e.value.name == "OSIS_ERR_BAD_WEIGHTS"
@@ -82,7 +88,7 @@ def test_bad_input_raises_with_code_and_engine_survives():
 def test_the_options_struct_is_the_librarys():
     o = osis._default_options()
     assert o.struct_size == osis.ctypes.sizeof(osis._Options)
-    assert (o.thing_box_margin, o.ground_height) == (-1.0, -1.0)
+    assert (o.thing_box_margin, o.ground_height, o.ground_removal) == (-1.0, -1.0, -1.0)
 
 
 def test_dbscan_matches_a_numpy_reference():

@@ -1,0 +1,143 @@
+//! The ground under the points, for the two steps that are not in the paper and look at it:
+//! the ground gate of the association ([`crate::associate::GroundCheck`]) and the ground
+//! removal before the unknown points are clustered ([`Floor`]). Both split the region's BEV
+//! plane into [`GROUND_CELL`] squares and take a square's ground height from its lowest point.
+
+use rayon::prelude::*;
+
+use crate::config::{Roi, GROUND_CELL};
+
+/// The [`GROUND_CELL`] squares over a region's x and y ranges, numbered row by row (y outer).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroundGrid {
+    x0: f32,
+    y0: f32,
+    nx: usize,
+    ny: usize,
+}
+
+impl GroundGrid {
+    /// The squares that cover `x` × `y` (at least one along each).
+    pub fn new(x: [f32; 2], y: [f32; 2]) -> Self {
+        let n = |r: [f32; 2]| (((r[1] - r[0]) / GROUND_CELL).ceil() as usize).max(1);
+        Self {
+            x0: x[0],
+            y0: y[0],
+            nx: n(x),
+            ny: n(y),
+        }
+    }
+
+    /// The squares over a model's region.
+    pub fn of(roi: &Roi) -> Self {
+        Self::new(roi.x, roi.y)
+    }
+
+    /// How many squares there are.
+    pub fn len(&self) -> usize {
+        self.nx * self.ny
+    }
+
+    /// Whether there are none (never: a grid has at least one square).
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The square of a point inside the region; the clamp keeps a rounding at an edge inside
+    /// the grid. (Through i32: converted to usize, the ground gate's floor loop ran 1.5 times
+    /// as long.)
+    #[inline]
+    pub fn square(&self, p: &[f32; 3]) -> u32 {
+        let c = |v: f32, v0: f32, n: usize| {
+            (((v - v0) * (1.0 / GROUND_CELL)) as i32).clamp(0, n as i32 - 1) as u32
+        };
+        c(p[1], self.y0, self.ny) * self.nx as u32 + c(p[0], self.x0, self.nx)
+    }
+}
+
+/// Ground removal (not in the paper): the height of the lowest point of each square, so that
+/// the unknown points close above it, which are ground (a sidewalk, a verge, a road the
+/// network did not call road) and not an object, can be left out of the unknown clusters.
+///
+/// In the paper's data every kind of ground is a known stuff class, so no ground reaches
+/// DBSCAN. Where a model knows only some of them, the rest go to U, and DBSCAN joins each
+/// object that stands on them to one cluster of the whole surface.
+#[derive(Debug, Default)]
+pub struct Floor {
+    /// Per square: the lowest point's height (+∞ where a square has none).
+    heights: Vec<f32>,
+}
+
+impl Floor {
+    /// The lowest point of each square of `grid` among `points` (all inside its region): a
+    /// grid per piece of the points on the pool, then the pieces' minima.
+    pub fn measure(&mut self, grid: &GroundGrid, points: &[[f32; 3]]) {
+        let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
+        let n = grid.len();
+        let lowest = points
+            .par_chunks(piece)
+            .map(|pts| {
+                let mut g = vec![f32::INFINITY; n];
+                for p in pts {
+                    let c = grid.square(p) as usize;
+                    g[c] = g[c].min(p[2]);
+                }
+                g
+            })
+            .reduce(
+                || vec![f32::INFINITY; n],
+                |mut a, b| {
+                    for (x, y) in a.iter_mut().zip(b) {
+                        *x = x.min(y);
+                    }
+                    a
+                },
+            );
+        self.heights = lowest;
+    }
+
+    /// Whether `p` lies less than `height` above the lowest point of its square.
+    #[inline]
+    pub fn near(&self, grid: &GroundGrid, p: &[f32; 3], height: f32) -> bool {
+        p[2] - self.heights[grid.square(p) as usize] < height
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn squares_cover_the_region_row_by_row() {
+        let g = GroundGrid::new([-4.0, 4.0], [0.0, 3.0]);
+        assert_eq!(g.len(), 4 * 2);
+        assert_eq!(g.square(&[-4.0, 0.0, 0.0]), 0);
+        assert_eq!(g.square(&[-2.0, 0.0, 0.0]), 1);
+        assert_eq!(g.square(&[3.9, 2.9, 0.0]), 7);
+        // A rounding past an edge stays in the last square.
+        assert_eq!(g.square(&[4.0, 3.0, 0.0]), 7);
+    }
+
+    #[test]
+    fn the_floor_is_each_squares_lowest_point() {
+        let g = GroundGrid::new([0.0, 4.0], [0.0, 2.0]);
+        // Square 0: a sidewalk at 0.15 with an object on it; square 1: the road at 0.
+        let pts: Vec<[f32; 3]> = (0..1000)
+            .map(|i| {
+                let t = i as f32 / 1000.0;
+                match i % 4 {
+                    0 => [t * 1.9, 1.0, 0.15],
+                    1 => [0.5, t * 1.9, 0.15 + t],
+                    _ => [2.0 + t * 1.9, 1.0, 0.0],
+                }
+            })
+            .collect();
+        let mut f = Floor::default();
+        f.measure(&g, &pts);
+        assert_eq!(f.heights, vec![0.15, 0.0]);
+        assert!(f.near(&g, &[1.0, 1.0, 0.2], 0.1));
+        assert!(!f.near(&g, &[1.0, 1.0, 0.3], 0.1));
+        assert!(!f.near(&g, &[1.0, 1.0, 0.15], 0.0));
+        assert!(f.near(&g, &[3.0, 1.0, 0.05], 0.1));
+    }
+}
