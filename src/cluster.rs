@@ -127,6 +127,8 @@ pub struct Dbscan {
     cell_state: Vec<(u32, bool)>,
     /// Per cell: the box (lo then hi, padded) around its cores' features.
     cell_boxes: Vec<f32>,
+    /// Per cell: the lowest cluster label of its cores (`i32::MAX` without cores).
+    cell_labels: Vec<i32>,
     /// Per root: the lowest original index of its component, then its label; and the
     /// (lowest index, root) pairs in label order.
     first: Vec<AtomicU32>,
@@ -184,6 +186,7 @@ impl Dbscan {
         self.mark_cores(dim, eps * eps, min_points);
         self.union_cores(dim, eps * eps);
         self.number_clusters();
+        self.label_cells();
         self.attach_borders(dim, eps * eps);
         self.labels.resize(n + m, NOISE);
         for (pos, &i) in self.index.iter().enumerate() {
@@ -645,6 +648,23 @@ impl Dbscan {
         self.roots = roots;
     }
 
+    /// Each cell's lowest cluster label among its cores (`i32::MAX` without cores).
+    fn label_cells(&mut self) {
+        let mut labels = std::mem::take(&mut self.cell_labels);
+        let this = &*self;
+        (0..this.runs.len())
+            .into_par_iter()
+            .map(|c| {
+                this.points_of(c)
+                    .filter(|&j| this.core[j].load(Relaxed))
+                    .map(|j| this.sorted_labels[j].load(Relaxed))
+                    .min()
+                    .unwrap_or(i32::MAX)
+            })
+            .collect_into_vec(&mut labels);
+        self.cell_labels = labels;
+    }
+
     /// A border point joins the lowest-numbered cluster among its core neighbours.
     fn attach_borders(&self, dim: usize, eps2: f32) {
         (0..self.runs.len()).into_par_iter().for_each(|ci| {
@@ -701,8 +721,9 @@ impl Dbscan {
     }
 
     /// The lowest cluster label among the core points within eps of `p` (padded) in `cells`,
-    /// or noise. Cells without cores are passed over, and so are those whose cores' box (see
-    /// [`Self::union_cores`]) lies more than eps from `p`.
+    /// or noise. Cells passed over: those without cores, those whose cores' labels are all at
+    /// least the best found so far, and those whose cores' box (see [`Self::union_cores`])
+    /// lies more than eps from `p`.
     fn lowest_label(
         &self,
         p: &[f32],
@@ -713,8 +734,11 @@ impl Dbscan {
         let stride = padded(dim);
         let mut best = i32::MAX;
         for c in cells {
+            if self.cell_labels[c] >= best {
+                continue;
+            }
             let bx = self.cell_boxes[c * 2 * stride..(c + 1) * 2 * stride].split_at(stride);
-            if self.cell_state[c].0 == NO_CORE || box_gap2((p, p), bx) > eps2 {
+            if box_gap2((p, p), bx) > eps2 {
                 continue;
             }
             for j in self.points_of(c) {
