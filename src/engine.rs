@@ -445,7 +445,8 @@ impl Session {
                     Some(h) => {
                         for (i, (a, p)) in assoc.iter().zip(pts).enumerate() {
                             let unknown = a.assignment == Assignment::Unknown;
-                            let near = floor.near(&grid, p, h);
+                            // Only an unknown point's floor is looked up (they come in runs).
+                            let near = unknown && floor.near(&grid, p, h);
                             out[kept] = (c * CHUNK + i) as u32;
                             ground[low] = (c * CHUNK + i) as u32;
                             kept += usize::from(unknown & !near);
