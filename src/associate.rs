@@ -810,6 +810,8 @@ pub struct GroundCheck<'a> {
     pub ground: &'a [bool],
     /// See [`crate::config::GroundGate::max_height`].
     pub max_height: f32,
+    /// See [`crate::config::GroundGate::thing_clearance`].
+    pub thing_clearance: Option<f32>,
     /// The squares over the region, which holds every point.
     pub grid: GroundGrid,
     /// Scratch of at least one entry per point, kept by the caller from frame to frame: the
@@ -819,29 +821,43 @@ pub struct GroundCheck<'a> {
 }
 
 impl GroundCheck<'_> {
-    /// A point's mark: its square (low half) and, if it went to a ground class, its height
-    /// (high half; +∞ if not).
+    /// A point's mark: its square (the low 30 bits), whether it went to a ground class or (with
+    /// a clearance) to a thing (bits 30 and 31), and then its height (high half; +∞ if
+    /// neither).
     #[inline]
     fn mark(&self, p: &[f32; 3], a: &Association) -> u64 {
-        let ground = match a.assignment {
-            Assignment::Stuff(s) => self.ground.get(s as usize).copied().unwrap_or(false),
-            _ => false,
+        let kind = match a.assignment {
+            Assignment::Stuff(s) if self.ground.get(s as usize).copied().unwrap_or(false) => {
+                MARK_GROUND
+            }
+            Assignment::Thing(_) if self.thing_clearance.is_some() => MARK_THING,
+            _ => 0,
         };
-        let z = if ground { p[2] } else { f32::INFINITY };
-        u64::from(z.to_bits()) << 32 | u64::from(self.grid.square(p))
+        let z = if kind != 0 { p[2] } else { f32::INFINITY };
+        u64::from(z.to_bits()) << 32 | kind | u64::from(self.grid.square(p))
     }
 }
 
-/// A mark's square and height.
+/// A mark's flags: the point went to a ground class, or to a thing.
+const MARK_GROUND: u64 = 1 << 30;
+const MARK_THING: u64 = 1 << 31;
+
+/// A mark's square, its kind (one of the flags or 0) and height.
 #[inline]
-fn unmark(m: u64) -> (usize, f32) {
-    ((m & 0xFFFF_FFFF) as usize, f32::from_bits((m >> 32) as u32))
+fn unmark(m: u64) -> (usize, u64, f32) {
+    (
+        (m & (MARK_GROUND - 1)) as usize,
+        m & (MARK_GROUND | MARK_THING),
+        f32::from_bits((m >> 32) as u32),
+    )
 }
 
 /// Points the first pass put on a ground class are checked against the ground under them:
-/// the lowest point put on a ground class within the same [`crate::config::GROUND_CELL`] square. One that
-/// lies more than `max_height` above it is associated again without the ground classes (its
-/// U probability too), and goes to a thing, another stuff class or U.
+/// the lowest point put on a ground class within the same [`crate::config::GROUND_CELL`]
+/// square. One that lies more than `max_height` above it is associated again without the
+/// ground classes (its U probability too), and goes to a thing, another stuff class or U.
+/// With a thing clearance, a point put on a thing that lies less than the clearance above it
+/// is associated again without the things, and goes to a stuff class or U.
 ///
 /// (On the Sim4D `val` splits the points the network put on the road lay within 0.037 m of
 /// their cell's lowest in 95 % of cases, and the unknown objects' points it put there 0.12 m
@@ -854,7 +870,6 @@ fn gate_ground(
     check: &GroundCheck,
     out: &mut [Association],
 ) {
-    let dim = step.dim;
     assert_eq!(check.ground.len(), stuff.len());
     assert_eq!(out.len(), points.len());
     let squares = check.grid.len();
@@ -868,11 +883,23 @@ fn gate_ground(
         .map(|marks| {
             let mut g = vec![f32::INFINITY; 2 * squares];
             let (even, odd) = g.split_at_mut(squares);
+            // A thing's height is not the ground's.
+            let ground = |m: u64| {
+                let (c, kind, z) = unmark(m);
+                (
+                    c,
+                    if kind == MARK_GROUND {
+                        z
+                    } else {
+                        f32::INFINITY
+                    },
+                )
+            };
             for pair in marks.chunks(2) {
-                let (c, z) = unmark(pair[0].load(Relaxed));
+                let (c, z) = ground(pair[0].load(Relaxed));
                 even[c] = even[c].min(z);
                 if let Some(m) = pair.get(1) {
-                    let (c, z) = unmark(m.load(Relaxed));
+                    let (c, z) = ground(m.load(Relaxed));
                     odd[c] = odd[c].min(z);
                 }
             }
@@ -890,47 +917,92 @@ fn gate_ground(
                 a
             },
         );
-    // The ground points high above their floor, piece by piece, a block at a time: every index
-    // is stored, and the count moves past the ones that are high (a height of +∞, not on the
-    // ground, is never high).
-    let high: Vec<usize> = marks
+    // The ground points high above their floor and the thing points close above it, piece by
+    // piece, a block at a time: every index is stored, and the count moves past the ones
+    // found (a height of +∞, neither kind, is never high; a square without ground has no
+    // floor to be close to).
+    let clearance = check.thing_clearance.unwrap_or(f32::NEG_INFINITY);
+    let (high, low): (Vec<usize>, Vec<usize>) = marks
         .par_chunks(piece)
         .enumerate()
-        .flat_map_iter(|(k, marks)| {
-            let mut found = Vec::new();
+        .map(|(k, marks)| {
+            let (mut high, mut low) = (Vec::new(), Vec::new());
             const BLOCK: usize = 1024;
-            let mut buf = [0usize; BLOCK];
+            let (mut hb, mut lb) = ([0usize; BLOCK], [0usize; BLOCK]);
             for (b, block) in marks.chunks(BLOCK).enumerate() {
-                let mut n = 0;
+                let (mut nh, mut nl) = (0, 0);
                 for (i, m) in block.iter().enumerate() {
-                    let (c, z) = unmark(m.load(Relaxed));
-                    buf[n] = k * piece + b * BLOCK + i;
-                    n += usize::from(z != f32::INFINITY && z - floor[c] > check.max_height);
+                    let (c, kind, z) = unmark(m.load(Relaxed));
+                    let above = z - floor[c];
+                    hb[nh] = k * piece + b * BLOCK + i;
+                    lb[nl] = k * piece + b * BLOCK + i;
+                    nh += usize::from(kind == MARK_GROUND && above > check.max_height);
+                    nl += usize::from(
+                        kind == MARK_THING && floor[c] != f32::INFINITY && above < clearance,
+                    );
                 }
-                found.extend_from_slice(&buf[..n]);
+                high.extend_from_slice(&hb[..nh]);
+                low.extend_from_slice(&lb[..nl]);
             }
-            found
+            (high, low)
         })
-        .collect();
-    if high.is_empty() {
-        return;
-    }
-    let pts: Vec<[f32; 3]> = high.iter().map(|&i| points[i]).collect();
-    let emb: Vec<f32> = high
-        .iter()
-        .flat_map(|&i| &embeddings[i * dim..(i + 1) * dim])
-        .copied()
-        .collect();
-    // The stuff prototypes that stay, and their indices among all.
+        .reduce(
+            || (Vec::new(), Vec::new()),
+            |(mut h, mut l), (h2, l2)| {
+                h.extend(h2);
+                l.extend(l2);
+                (h, l)
+            },
+        );
+    // The high ones without the ground classes: the stuff prototypes that stay, and their
+    // indices among all.
     let kept: Vec<u32> = (0..stuff.len() as u32)
         .filter(|&s| !check.ground[s as usize])
         .collect();
     let others: Vec<Prototype> = kept.iter().map(|&s| stuff[s as usize].clone()).collect();
+    again(step, points, embeddings, &high, &others, out, |s| {
+        kept[s as usize]
+    });
+    // The low ones without the things.
+    let no_things = ThingSet {
+        centers: &[],
+        prototypes: &[],
+        gate: None,
+    };
+    let stuff_only = Step {
+        things: &no_things,
+        candidates: None,
+        ..*step
+    };
+    again(&stuff_only, points, embeddings, &low, stuff, out, |s| s);
+}
+
+/// Associate the points `which` again with `step` against `stuff` (stuff index s being the
+/// full list's `index(s)`), over their first assignments in `out`.
+fn again(
+    step: &Step,
+    points: &[[f32; 3]],
+    embeddings: &[f32],
+    which: &[usize],
+    stuff: &[Prototype],
+    out: &mut [Association],
+    index: impl Fn(u32) -> u32,
+) {
+    if which.is_empty() {
+        return;
+    }
+    let dim = step.dim;
+    let pts: Vec<[f32; 3]> = which.iter().map(|&i| points[i]).collect();
+    let emb: Vec<f32> = which
+        .iter()
+        .flat_map(|&i| &embeddings[i * dim..(i + 1) * dim])
+        .copied()
+        .collect();
     let mut again = Vec::new();
-    one_pass(step, &pts, &emb, &others, None, &mut again);
-    for (&i, mut a) in high.iter().zip(again) {
+    one_pass(step, &pts, &emb, stuff, None, &mut again);
+    for (&i, mut a) in which.iter().zip(again) {
         if let Assignment::Stuff(s) = a.assignment {
-            a.assignment = Assignment::Stuff(kept[s as usize]);
+            a.assignment = Assignment::Stuff(index(s));
         }
         out[i] = a;
     }
@@ -1373,6 +1445,7 @@ mod tests {
         let check = GroundCheck {
             ground: &[false, true, false],
             max_height: 0.1,
+            thing_clearance: None,
             grid: GroundGrid::new([-4.0, 8.0], [-4.0, 8.0]),
             marks: &marks,
         };
@@ -1400,9 +1473,10 @@ mod tests {
     }
 
     #[test]
-    fn the_ground_gate_matches_associating_the_high_points_on_their_own() {
+    fn the_ground_gate_matches_associating_the_high_and_low_points_on_their_own() {
         // Many anchors (the k-nearest look-up of the whole frame serves the second pass), three
-        // stuff classes of which the middle one lies on the ground, heights up to 0.3 m.
+        // stuff classes of which the middle one lies on the ground, heights up to 0.3 m; with
+        // and without a thing clearance.
         let mut rng = crate::rng::SplitMix64::new(33);
         let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
         let f = 8;
@@ -1430,29 +1504,10 @@ mod tests {
         };
         let (k, h, unknown) = (2, 0.1, -3.0);
         let marks: Vec<AtomicU64> = (0..n).map(|_| AtomicU64::new(0)).collect();
-        let check = GroundCheck {
-            ground: &[false, true, false],
-            max_height: h,
-            grid: GroundGrid::new([-30.0, 30.0], [-30.0, 30.0]),
-            marks: &marks,
-        };
-        let mut got = Vec::new();
+        // The reference's plain association and the floor of each 2 m square by brute force.
+        let mut plain = Vec::new();
         associate(
-            &points,
-            &emb,
-            f,
-            &things,
-            &stuff,
-            unknown,
-            k,
-            Some(&check),
-            &mut got,
-        );
-        // The reference: the plain association, the floor of each 2 m square by brute force,
-        // and the high points associated on their own without stuff 1.
-        let mut want = Vec::new();
-        associate(
-            &points, &emb, f, &things, &stuff, unknown, k, None, &mut want,
+            &points, &emb, f, &things, &stuff, unknown, k, None, &mut plain,
         );
         let square = |p: &[f32; 3]| {
             (
@@ -1460,7 +1515,7 @@ mod tests {
                 ((p[1] + 30.0) / 2.0) as usize,
             )
         };
-        let on_ground: Vec<bool> = want
+        let on_ground: Vec<bool> = plain
             .iter()
             .map(|a| a.assignment == Assignment::Stuff(1))
             .collect();
@@ -1472,38 +1527,96 @@ mod tests {
                 .map(|(q, _)| q[2])
                 .fold(f32::INFINITY, f32::min)
         };
-        let high: Vec<usize> = (0..n)
-            .filter(|&i| on_ground[i] && points[i][2] - floor(&points[i]) > h)
-            .collect();
-        let pts: Vec<[f32; 3]> = high.iter().map(|&i| points[i]).collect();
-        let sub: Vec<f32> = high
-            .iter()
-            .flat_map(|&i| emb[i * f..(i + 1) * f].to_vec())
-            .collect();
-        let others = [stuff[0].clone(), stuff[2].clone()];
-        let mut again = Vec::new();
-        associate(
-            &pts, &sub, f, &things, &others, unknown, k, None, &mut again,
-        );
-        for (&i, mut a) in high.iter().zip(again) {
-            if let Assignment::Stuff(s) = a.assignment {
-                a.assignment = Assignment::Stuff([0, 2][s as usize]);
+        let floors: Vec<f32> = points.iter().map(floor).collect();
+        let no_things = ThingSet {
+            centers: &[],
+            prototypes: &[],
+            gate: None,
+        };
+        // The points `which` associated on their own, against `things` and `stuff` (whose s is
+        // the full list's `index[s]`), over `want`.
+        let again = |want: &mut [Association],
+                     which: &[usize],
+                     things: &ThingSet,
+                     stuff: &[Prototype],
+                     index: &[u32]| {
+            let pts: Vec<[f32; 3]> = which.iter().map(|&i| points[i]).collect();
+            let sub: Vec<f32> = which
+                .iter()
+                .flat_map(|&i| emb[i * f..(i + 1) * f].to_vec())
+                .collect();
+            let mut again = Vec::new();
+            associate(&pts, &sub, f, things, stuff, unknown, k, None, &mut again);
+            for (&i, mut a) in which.iter().zip(again) {
+                if let Assignment::Stuff(s) = a.assignment {
+                    a.assignment = Assignment::Stuff(index[s as usize]);
+                }
+                want[i] = a;
             }
-            want[i] = a;
-        }
-        let ground = on_ground.iter().filter(|&&g| g).count();
-        assert!(
-            high.len() > 50 && high.len() < ground,
-            "{} of {ground}",
-            high.len()
-        );
-        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-            assert_eq!(g.assignment, w.assignment, "point {i}");
-            assert_eq!(
-                g.unknown_prob.map(f32::to_bits),
-                w.unknown_prob.map(f32::to_bits),
-                "point {i}"
+        };
+        for clearance in [None, Some(0.05)] {
+            let check = GroundCheck {
+                ground: &[false, true, false],
+                max_height: h,
+                thing_clearance: clearance,
+                grid: GroundGrid::new([-30.0, 30.0], [-30.0, 30.0]),
+                marks: &marks,
+            };
+            let mut got = Vec::new();
+            associate(
+                &points,
+                &emb,
+                f,
+                &things,
+                &stuff,
+                unknown,
+                k,
+                Some(&check),
+                &mut got,
             );
+            // The high points without stuff 1; the low thing points without the things.
+            let mut want = plain.clone();
+            let high: Vec<usize> = (0..n)
+                .filter(|&i| on_ground[i] && points[i][2] - floors[i] > h)
+                .collect();
+            let others = [stuff[0].clone(), stuff[2].clone()];
+            again(&mut want, &high, &things, &others, &[0, 2]);
+            let ground = on_ground.iter().filter(|&&g| g).count();
+            assert!(
+                high.len() > 50 && high.len() < ground,
+                "{} of {ground}",
+                high.len()
+            );
+            if let Some(c) = clearance {
+                let low: Vec<usize> = (0..n)
+                    .filter(|&i| {
+                        matches!(plain[i].assignment, Assignment::Thing(_))
+                            && floors[i].is_finite()
+                            && points[i][2] - floors[i] < c
+                    })
+                    .collect();
+                let things_won = plain
+                    .iter()
+                    .filter(|a| matches!(a.assignment, Assignment::Thing(_)))
+                    .count();
+                assert!(
+                    low.len() > 20 && low.len() < things_won,
+                    "{} of {things_won}",
+                    low.len()
+                );
+                again(&mut want, &low, &no_things, &stuff, &[0, 1, 2]);
+                assert!(low
+                    .iter()
+                    .any(|&i| want[i].assignment == Assignment::Stuff(1)));
+            }
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.assignment, w.assignment, "point {i}");
+                assert_eq!(
+                    g.unknown_prob.map(f32::to_bits),
+                    w.unknown_prob.map(f32::to_bits),
+                    "point {i}"
+                );
+            }
         }
     }
 }

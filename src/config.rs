@@ -116,6 +116,11 @@ pub struct GroundGate {
     /// How high (m) above the lowest point that the association put on a ground class in its
     /// ground cell (a [`GROUND_CELL`] square of the BEV plane) a point may go to one.
     pub max_height: f32,
+    /// Where set, how high (m) above that lowest point a point must lie to go to a thing: one
+    /// put on a thing closer to the ground competes again without the things. None: things
+    /// reach down to the ground.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thing_clearance: Option<f32>,
 }
 
 /// Edge (m) of the BEV squares over which the ground gate and the ground removal take the
@@ -222,6 +227,11 @@ impl InferenceConfig {
             }
             if g.classes.is_empty() {
                 return bad("ground_gate needs at least one class".into());
+            }
+            if let Some(c) = g.thing_clearance.filter(|c| !(c.is_finite() && *c >= 0.0)) {
+                return bad(format!(
+                    "ground_gate.thing_clearance must be finite and ≥ 0, got {c}"
+                ));
             }
         }
         if !(0.0..=1.0).contains(&self.beta) {
@@ -601,11 +611,20 @@ mod tests {
         let gate = |classes: &[&str], max_height| GroundGate {
             classes: classes.iter().map(|c| c.to_string()).collect(),
             max_height,
+            thing_clearance: None,
         };
         // Files written before the field existed have none.
         assert!(!c.to_json().contains("ground_gate"));
         c.inference.ground_gate = Some(gate(&["road"], 0.1));
         c.validate().unwrap();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        // A gate written before the clearance existed has none.
+        assert!(!c.to_json().contains("thing_clearance"));
+        let with_clearance = GroundGate {
+            thing_clearance: Some(0.05),
+            ..gate(&["road"], 0.1)
+        };
+        c.inference.ground_gate = Some(with_clearance.clone());
         assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
         for (bad, want) in [
             (gate(&["vehicle"], 0.1), "`vehicle`"),
@@ -613,6 +632,20 @@ mod tests {
             (gate(&[], 0.1), "at least one class"),
             (gate(&["road"], -0.1), "max_height"),
             (gate(&["road"], f32::NAN), "max_height"),
+            (
+                GroundGate {
+                    thing_clearance: Some(-0.01),
+                    ..with_clearance.clone()
+                },
+                "thing_clearance",
+            ),
+            (
+                GroundGate {
+                    thing_clearance: Some(f32::INFINITY),
+                    ..with_clearance
+                },
+                "thing_clearance",
+            ),
         ] {
             c.inference.ground_gate = Some(bad);
             let e = c.validate().unwrap_err().to_string();

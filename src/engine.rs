@@ -400,6 +400,7 @@ impl Session {
         let check = inf.ground_gate.as_ref().map(|gate| GroundCheck {
             ground: &ground,
             max_height: gate.max_height,
+            thing_clearance: gate.thing_clearance,
             grid: GroundGrid::of(&cfg.roi),
             marks: &fr.ground_marks,
         });

@@ -66,6 +66,12 @@ struct GroundArgs {
     /// where the model has none).
     #[arg(long, value_delimiter = ',')]
     ground_classes: Option<Vec<String>>,
+    /// Override the ground gate's thing clearance: a point the association puts on a thing
+    /// but that lies less than this height (m) above the lowest ground-class point of its 2 m
+    /// ground cell competes again without the things; `off` for none (methods that use the
+    /// model).
+    #[arg(long, value_parser = parse_metres)]
+    thing_clearance: Option<Metres>,
     /// Override the ground removal: unknown points less than this height (m) above the lowest
     /// point of their 2 m square join no unknown cluster; `off` for none, as in the paper
     /// (methods that use the model).
@@ -78,30 +84,36 @@ impl GroundArgs {
     fn gate(&self, model: Option<&Model>) -> osis::Result<Option<Option<GroundGate>>> {
         let own = model.and_then(|m| m.config().inference.ground_gate.clone());
         let bad = |m: &str| Err(osis::Error::InvalidArgument(m.into()));
-        match (self.ground_height, &self.ground_classes) {
-            (None, None) => Ok(None),
-            (Some(Metres(None)), None) => Ok(Some(None)),
-            (Some(Metres(None)), Some(_)) => bad("--ground-classes with --ground-height off"),
-            (h, classes) => {
-                let max_height =
-                    match (h, &own) {
-                        (Some(Metres(Some(h))), _) => h,
-                        (_, Some(g)) => g.max_height,
-                        _ => return bad(
-                            "--ground-classes needs --ground-height: the model has no ground gate",
-                        ),
-                    };
-                let classes =
-                    match (classes, own) {
-                        (Some(c), _) => c.clone(),
-                        (None, Some(g)) => g.classes,
-                        (None, None) => return bad(
-                            "--ground-height needs --ground-classes: the model has no ground gate",
-                        ),
-                    };
+        let none = "the model has no ground gate: give --ground-height and --ground-classes";
+        match (
+            self.ground_height,
+            &self.ground_classes,
+            self.thing_clearance,
+        ) {
+            (None, None, None) => Ok(None),
+            (Some(Metres(None)), None, None) => Ok(Some(None)),
+            (Some(Metres(None)), _, _) => {
+                bad("--ground-classes or --thing-clearance with --ground-height off")
+            }
+            (h, classes, clearance) => {
+                let max_height = match (h, &own) {
+                    (Some(Metres(Some(h))), _) => h,
+                    (_, Some(g)) => g.max_height,
+                    _ => return bad(none),
+                };
+                let thing_clearance = match (clearance, &own) {
+                    (Some(Metres(c)), _) => c,
+                    (None, g) => g.as_ref().and_then(|g| g.thing_clearance),
+                };
+                let classes = match (classes, own) {
+                    (Some(c), _) => c.clone(),
+                    (None, Some(g)) => g.classes,
+                    (None, None) => return bad(none),
+                };
                 Ok(Some(Some(GroundGate {
                     classes,
                     max_height,
+                    thing_clearance,
                 })))
             }
         }
@@ -284,9 +296,13 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     }
     match &report.ground_gate {
         Some(g) => println!(
-            "ground gate: {} up to {} m above the ground",
+            "ground gate: {} up to {} m above the ground; things {}",
             g.classes.join(", "),
-            g.max_height
+            g.max_height,
+            g.thing_clearance
+                .map_or("down to the ground".into(), |c| format!(
+                    "from {c} m above it"
+                ))
         ),
         None => println!("ground gate: off"),
     }

@@ -549,6 +549,7 @@ mod tests {
             ground_gate: Some(Some(GroundGate {
                 classes: vec!["road".into()],
                 max_height: 0.1,
+                thing_clearance: Some(0.05),
             })),
             ground_removal: Some(Some(0.25)),
         };
@@ -620,6 +621,7 @@ mod tests {
                     ground_gate: Some(Some(GroundGate {
                         classes: vec!["road".into()],
                         max_height: f32::INFINITY,
+                        thing_clearance: None,
                     })),
                     ..Overrides::default()
                 },

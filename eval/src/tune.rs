@@ -75,7 +75,13 @@ fn shortest_gate<S: serde::Serializer>(
     s: S,
 ) -> std::result::Result<S::Ok, S::Error> {
     g.as_ref()
-        .map(|g| serde_json::json!({ "classes": g.classes, "max_height": short(g.max_height) }))
+        .map(|g| {
+            serde_json::json!({
+                "classes": g.classes,
+                "max_height": short(g.max_height),
+                "thing_clearance": g.thing_clearance.map(short),
+            })
+        })
         .serialize(s)
 }
 

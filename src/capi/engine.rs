@@ -52,10 +52,15 @@ pub struct osis_options {
     /// The ground removal (not in the paper): unknown points less than this height (m, ≥ 0)
     /// above the lowest point of their 2 m ground cell are ground; DBSCAN does not cluster
     /// them, and each joins a cluster only as a border point would (or none). 0: every unknown
-    /// point is clustered, as in the paper. Negative: the model's setting. The last field so
-    /// far: a struct from an older header, which ends before a field, is still accepted (the
-    /// fields it lacks take their defaults).
+    /// point is clustered, as in the paper. Negative: the model's setting.
     pub ground_removal: f64,
+    /// The ground gate's thing clearance (not in the paper): a point the association puts on
+    /// a thing but that lies less than this height (m, ≥ 0) above the lowest ground-class
+    /// point of its 2 m ground cell competes again without the things. 0: none. Negative: the
+    /// model's setting. A clearance on a model without a ground gate is refused. The last
+    /// field so far: a struct from an older header, which ends before a field, is still
+    /// accepted (the fields it lacks take their defaults).
+    pub thing_clearance: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -109,6 +114,7 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     thing_box_margin: -1.0,
     ground_height: -1.0,
     ground_removal: -1.0,
+    thing_clearance: -1.0,
 };
 
 /// Size of the options struct before `thing_box_margin` (the one with `threads` last).
@@ -120,6 +126,9 @@ const OPTIONS_V0_3_SIZE: usize = std::mem::offset_of!(osis_options, ground_heigh
 /// Size of the options struct before `ground_removal` (the one with `ground_height` last).
 #[cfg(test)]
 const OPTIONS_V0_4_SIZE: usize = std::mem::offset_of!(osis_options, ground_removal);
+/// Size of the options struct before `thing_clearance` (the one with `ground_removal` last).
+#[cfg(test)]
+const OPTIONS_V0_5_SIZE: usize = std::mem::offset_of!(osis_options, thing_clearance);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -223,6 +232,21 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     let v = o.ground_removal;
     if v.is_nan() || v >= 0.0 {
         inf.ground_removal = (v != 0.0).then_some(v as f32);
+    }
+    let v = o.thing_clearance;
+    if v.is_nan() || v > 0.0 {
+        match &mut inf.ground_gate {
+            Some(g) => g.thing_clearance = Some(v as f32),
+            None => {
+                return Err(Error::InvalidArgument(format!(
+                    "options.thing_clearance is {v}, but the model has no ground gate: its config names the ground classes (0 or negative here)"
+                )))
+            }
+        }
+    } else if v == 0.0 {
+        if let Some(g) = &mut inf.ground_gate {
+            g.thing_clearance = None;
+        }
     }
     inf.validate().map_err(|e| {
         Error::InvalidArgument(format!(
@@ -612,6 +636,7 @@ mod tests {
         cfg.inference.ground_gate = Some(crate::config::GroundGate {
             classes: vec!["road".into()],
             max_height: 0.1,
+            thing_clearance: Some(0.05),
         });
         cfg.inference.ground_removal = Some(0.25);
         let m = Model::from_weights(&crate::weights::Weights::random(&cfg, 1).unwrap()).unwrap();
@@ -678,6 +703,13 @@ mod tests {
                 .ground_gate
                 .map(|g| (g.classes, g.max_height))
         };
+        let clearance = |m: &Model, o: &osis_options| {
+            apply_options(m, o)
+                .unwrap()
+                .inference
+                .ground_gate
+                .and_then(|g| g.thing_clearance)
+        };
         let road = || vec!["road".to_string()];
         for (v, want) in [(0.2, Some(0.2)), (f64::INFINITY, None), (-1.0, Some(0.1))] {
             o.ground_height = v;
@@ -710,6 +742,25 @@ mod tests {
         assert_eq!(removal(&o), Some(0.25));
         o.struct_size = std::mem::size_of::<osis_options>();
         o.ground_removal = -1.0;
+        // The thing clearance: a height, none (0), or the model's (negative); refused by name
+        // when bad, or on a model without a ground gate; the struct before it keeps the
+        // model's.
+        for (v, want) in [(0.1, Some(0.1)), (0.0, None), (-1.0, Some(0.05))] {
+            o.thing_clearance = v;
+            assert_eq!(clearance(&m, &o), want, "{v}");
+        }
+        for bad in [f64::NAN, f64::INFINITY] {
+            o.thing_clearance = bad;
+            assert!(refused(&m, &o, "thing_clearance"));
+        }
+        o.thing_clearance = 0.05;
+        assert!(refused(&plain, &o, "no ground gate"));
+        o.thing_clearance = 0.0;
+        assert_eq!(clearance(&plain, &o), None);
+        o.struct_size = OPTIONS_V0_5_SIZE;
+        assert_eq!(clearance(&m, &o), Some(0.05));
+        o.struct_size = std::mem::size_of::<osis_options>();
+        o.thing_clearance = -1.0;
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();

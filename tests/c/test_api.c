@@ -174,6 +174,9 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.ground_height = 0.1; /* this model has no ground gate to set a height for */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_height");
     osis_options_default(&o);
+    o.thing_clearance = 0.05; /* the ground gate's: this model has none */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "thing_clearance");
+    osis_options_default(&o);
     o.ground_removal = INFINITY; /* a height, or 0 for none */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_removal");
     osis_options_default(&o);

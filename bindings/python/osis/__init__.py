@@ -59,6 +59,7 @@ class _Options(ctypes.Structure):
         ("thing_box_margin", ctypes.c_double),
         ("ground_height", ctypes.c_double),
         ("ground_removal", ctypes.c_double),
+        ("thing_clearance", ctypes.c_double),
     ]
 
 

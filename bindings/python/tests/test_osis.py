@@ -80,6 +80,11 @@ def test_bad_input_raises_with_code_and_engine_survives():
     with pytest.raises(osis.OsisError) as e:
         osis.Engine(WEIGHTS, ground_removal=float("inf"))
     assert "ground_removal" in e.value.message
+    # The thing clearance is the ground gate's: refused on a model without one; 0 is none.
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, thing_clearance=0.05)
+    assert "thing_clearance" in e.value.message
+    osis.Engine(WEIGHTS, thing_clearance=0.0)
     with pytest.raises(osis.OsisError) as e:
         osis.Model(data=b"not a weights file at all")
     assert e.value.name == "OSIS_ERR_BAD_WEIGHTS"
@@ -88,7 +93,7 @@ def test_bad_input_raises_with_code_and_engine_survives():
 def test_the_options_struct_is_the_librarys():
     o = osis._default_options()
     assert o.struct_size == osis.ctypes.sizeof(osis._Options)
-    assert (o.thing_box_margin, o.ground_height, o.ground_removal) == (-1.0, -1.0, -1.0)
+    assert (o.thing_box_margin, o.ground_height, o.ground_removal, o.thing_clearance) == (-1.0,) * 4
 
 
 def test_dbscan_matches_a_numpy_reference():
