@@ -654,12 +654,16 @@ impl Dbscan {
         let this = &*self;
         (0..this.runs.len())
             .into_par_iter()
-            .map(|c| {
-                this.points_of(c)
+            .map(|c| match this.cell_state[c] {
+                (NO_CORE, _) => i32::MAX,
+                // All its cores in one component: its first core's label.
+                (first, true) => this.sorted_labels[first as usize].load(Relaxed),
+                _ => this
+                    .points_of(c)
                     .filter(|&j| this.core[j].load(Relaxed))
                     .map(|j| this.sorted_labels[j].load(Relaxed))
                     .min()
-                    .unwrap_or(i32::MAX)
+                    .unwrap_or(i32::MAX),
             })
             .collect_into_vec(&mut labels);
         self.cell_labels = labels;
@@ -684,6 +688,9 @@ impl Dbscan {
     /// (a scan line's neighbours): the cells with cores around a cell are looked up once for
     /// such a stretch.
     fn attach_border_only(&mut self, points: &[f32], dim: usize, eps2: f32) {
+        if points.is_empty() {
+            return;
+        }
         let n = self.index.len();
         let mut labels = std::mem::take(&mut self.labels);
         let mut near = std::mem::take(&mut self.near_cores);
