@@ -20,6 +20,11 @@
 //! features, where objects side by side differ in their embeddings, that halves the time of the
 //! union step. A [`Dbscan`] keeps its buffers from call to call.
 //!
+//! [`Dbscan::run_with_borders`] also takes points that may only be border points (the ground
+//! removal's, see [`crate::ground::Floor`]): they are not sorted into the grid, count in no
+//! neighbourhood and are never core; each looks up the sorted cells around its own and takes
+//! the label a border point would.
+//!
 //! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
 //! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
 //! faster on the same data: see the performance notes in the README.)
