@@ -815,8 +815,8 @@ pub struct GroundCheck<'a> {
     /// The squares over the region, which holds every point.
     pub grid: GroundGrid,
     /// Scratch of at least one entry per point, kept by the caller from frame to frame: the
-    /// first pass marks each point with its square and, if it went to a ground class, its
-    /// height, while the point is still in cache.
+    /// first pass marks each point with its square and, if it went to a ground class (or,
+    /// with a clearance, to a thing), that and its height, while the point is still in cache.
     pub marks: &'a [AtomicU64],
 }
 

@@ -689,9 +689,8 @@ impl Dbscan {
     }
 
     /// The label of each border-only point (see [`Self::run_with_borders`]) into `labels`
-    /// after the others'. Points in the caller's order often share a cell with the one before
-    /// (a scan line's neighbours): the cells with cores around a cell are looked up once for
-    /// such a stretch.
+    /// after the others'. Consecutive points in one cell share one look-up of the cells with
+    /// cores around it.
     fn attach_border_only(&mut self, points: &[f32], dim: usize, eps2: f32) {
         if points.is_empty() {
             return;

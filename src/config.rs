@@ -93,8 +93,10 @@ pub struct InferenceConfig {
     pub ground_gate: Option<GroundGate>,
     /// Ground removal (not in the paper): where set, the unknown points that lie less than this
     /// height (m) above the lowest point of their [`GROUND_CELL`] square are ground, not an
-    /// object: they stay unknown but join no cluster. None: every unknown point is clustered,
-    /// as in the paper (whose data has every kind of ground as a known stuff class).
+    /// object: DBSCAN does not cluster them, and each then joins a cluster only as a border
+    /// point would (see [`crate::cluster::Dbscan::run_with_borders`]), or stays an unknown
+    /// point without an instance. None: every unknown point is clustered, as in the paper
+    /// (whose data has every kind of ground as a known stuff class).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_removal: Option<f32>,
     /// β of eq. (2): weight of the 3D distance against the embedding distance in DBSCAN.

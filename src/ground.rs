@@ -57,7 +57,8 @@ impl GroundGrid {
 
 /// Ground removal (not in the paper): the height of the lowest point of each square, so that
 /// the unknown points close above it, which are ground (a sidewalk, a verge, a road the
-/// network did not call road) and not an object, can be left out of the unknown clusters.
+/// network did not call road) and not an object, are not clustered but only attached to the
+/// clusters (see [`crate::cluster::Dbscan::run_with_borders`]).
 ///
 /// In the paper's data every kind of ground is a known stuff class, so no ground reaches
 /// DBSCAN. Where a model knows only some of them, the rest go to U, and DBSCAN joins each

@@ -73,8 +73,8 @@ struct GroundArgs {
     #[arg(long, value_parser = parse_metres)]
     thing_clearance: Option<Metres>,
     /// Override the ground removal: unknown points less than this height (m) above the lowest
-    /// point of their 2 m square join no unknown cluster; `off` for none, as in the paper
-    /// (methods that use the model).
+    /// point of their 2 m square are not clustered, and only join a cluster as border points;
+    /// `off` for none, as in the paper (methods that use the model).
     #[arg(long, value_parser = parse_metres)]
     ground_removal: Option<Metres>,
 }
