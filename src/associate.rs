@@ -11,7 +11,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::decode::{Anchor, Prototype};
-use crate::ground::GroundGrid;
+use crate::ground::{lowest_per_square, GroundGrid};
 use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
@@ -874,49 +874,19 @@ fn gate_ground(
     assert_eq!(out.len(), points.len());
     let squares = check.grid.len();
     let marks = &check.marks[..points.len()];
-    // The lowest ground point of each square: a grid per piece of the marks on the pool, then
-    // the pieces' minima. Neighbouring points often share a square: the even and the odd
-    // ones take a grid each, so that each minimum waits on the one before the last.
-    let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
-    let floor = marks
-        .par_chunks(piece)
-        .map(|marks| {
-            let mut g = vec![f32::INFINITY; 2 * squares];
-            let (even, odd) = g.split_at_mut(squares);
-            // A thing's height is not the ground's.
-            let ground = |m: u64| {
-                let (c, kind, z) = unmark(m);
-                (
-                    c,
-                    if kind == MARK_GROUND {
-                        z
-                    } else {
-                        f32::INFINITY
-                    },
-                )
-            };
-            for pair in marks.chunks(2) {
-                let (c, z) = ground(pair[0].load(Relaxed));
-                even[c] = even[c].min(z);
-                if let Some(m) = pair.get(1) {
-                    let (c, z) = ground(m.load(Relaxed));
-                    odd[c] = odd[c].min(z);
-                }
-            }
-            even.iter()
-                .zip(odd.iter())
-                .map(|(a, b)| a.min(*b))
-                .collect::<Vec<f32>>()
-        })
-        .reduce(
-            || vec![f32::INFINITY; squares],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    *x = x.min(y);
-                }
-                a
+    // The lowest ground point of each square (a thing's height is not the ground's).
+    let floor = lowest_per_square(marks, squares, |m| {
+        let (c, kind, z) = unmark(m.load(Relaxed));
+        (
+            c,
+            if kind == MARK_GROUND {
+                z
+            } else {
+                f32::INFINITY
             },
-        );
+        )
+    });
+    let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
     // The ground points high above their floor and the thing points close above it, piece by
     // piece, a block at a time: every index is stored, and the count moves past the ones
     // found (a height of +∞, neither kind, is never high; a square without ground has no

@@ -397,11 +397,13 @@ impl Session {
             fr.ground_marks
                 .resize_with(fr.pts.len(), || AtomicU64::new(0));
         }
+        // The ground gate's and the ground removal's squares.
+        let grid = GroundGrid::of(&cfg.roi);
         let check = inf.ground_gate.as_ref().map(|gate| GroundCheck {
             ground: &ground,
             max_height: gate.max_height,
             thing_clearance: gate.thing_clearance,
-            grid: GroundGrid::of(&cfg.roi),
+            grid,
             marks: &fr.ground_marks,
         });
         associate(
@@ -420,7 +422,6 @@ impl Session {
         // 5. Open-set: DBSCAN of the unknown points over eq. (2), then the result.
         // The unknown points, found in chunks on the pool as the region's points were; with
         // the ground removal, those close above the ground in a list of their own.
-        let grid = GroundGrid::of(&cfg.roi);
         if inf.ground_removal.is_some() {
             fr.floor.measure(&grid, &fr.pts);
         }

@@ -55,6 +55,46 @@ impl GroundGrid {
     }
 }
 
+/// The lowest height in each of `squares` squares over `items`, `at` giving an item's square
+/// and height (+∞ for one that does not count): a grid per piece of the items on the pool,
+/// then the pieces' minima. Neighbouring items often share a square: the even and the odd ones
+/// take a grid each, so that each minimum waits on the one before the last.
+pub fn lowest_per_square<T: Sync>(
+    items: &[T],
+    squares: usize,
+    at: impl Fn(&T) -> (usize, f32) + Sync,
+) -> Vec<f32> {
+    let piece = items.len().div_ceil(rayon::current_num_threads()).max(1);
+    items
+        .par_chunks(piece)
+        .map(|items| {
+            let mut g = vec![f32::INFINITY; 2 * squares];
+            let (even, odd) = g.split_at_mut(squares);
+            for pair in items.chunks(2) {
+                let (c, z) = at(&pair[0]);
+                even[c] = even[c].min(z);
+                if let Some(item) = pair.get(1) {
+                    let (c, z) = at(item);
+                    odd[c] = odd[c].min(z);
+                }
+            }
+            for (e, o) in even.iter_mut().zip(odd.iter()) {
+                *e = e.min(*o);
+            }
+            g.truncate(squares);
+            g
+        })
+        .reduce(
+            || vec![f32::INFINITY; squares],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x = x.min(y);
+                }
+                a
+            },
+        )
+}
+
 /// Ground removal (not in the paper): the height of the lowest point of each square, so that
 /// the unknown points close above it, which are ground (a sidewalk, a verge, a road the
 /// network did not call road) and not an object, are not clustered but only attached to the
@@ -70,31 +110,9 @@ pub struct Floor {
 }
 
 impl Floor {
-    /// The lowest point of each square of `grid` among `points` (all inside its region): a
-    /// grid per piece of the points on the pool, then the pieces' minima.
+    /// The lowest point of each square of `grid` among `points` (all inside its region).
     pub fn measure(&mut self, grid: &GroundGrid, points: &[[f32; 3]]) {
-        let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
-        let n = grid.len();
-        let lowest = points
-            .par_chunks(piece)
-            .map(|pts| {
-                let mut g = vec![f32::INFINITY; n];
-                for p in pts {
-                    let c = grid.square(p) as usize;
-                    g[c] = g[c].min(p[2]);
-                }
-                g
-            })
-            .reduce(
-                || vec![f32::INFINITY; n],
-                |mut a, b| {
-                    for (x, y) in a.iter_mut().zip(b) {
-                        *x = x.min(y);
-                    }
-                    a
-                },
-            );
-        self.heights = lowest;
+        self.heights = lowest_per_square(points, grid.len(), |p| (grid.square(p) as usize, p[2]));
     }
 
     /// Whether `p` lies less than `height` above the lowest point of its square.
