@@ -168,22 +168,23 @@ typedef struct {
   /**
    * The ground gate (not in the paper): a point the association puts on one of the model's
    * ground classes (its config's `ground_gate.classes`) but that lies more than this height
-   * (m, ≥ 0) above the lowest such point of its 2 m ground cell competes again without
-   * them. `INFINITY`: no gate, as in the paper. Negative: the model's setting. A height on
+   * (m, ≥ 0) above the floor of such points in its 2 m ground cell (their second-lowest)
+   * competes again without them. `INFINITY`: no gate, as in the paper. Negative: the model's setting. A height on
    * a model without a ground gate is refused (the classes are the model's to name).
    */
   double ground_height;
   /**
    * The ground removal (not in the paper): unknown points less than this height (m, ≥ 0)
-   * above the lowest point of their 2 m ground cell are ground; DBSCAN does not cluster
+   * above the floor of their 2 m ground cell (its second-lowest point) are ground; DBSCAN
+   * does not cluster
    * them, and each joins a cluster only as a border point would (or none). 0: every unknown
    * point is clustered, as in the paper. Negative: the model's setting.
    */
   double ground_removal;
   /**
    * The ground gate's thing clearance (not in the paper): a point the association puts on
-   * a thing but that lies less than this height (m, ≥ 0) above the lowest ground-class
-   * point of its 2 m ground cell competes again without the things. 0: none. Negative: the
+   * a thing but that lies less than this height (m, ≥ 0) above the ground gate's floor of
+   * its 2 m ground cell competes again without the things. 0: none. Negative: the
    * model's setting. A clearance on a model without a ground gate is refused. The last
    * field so far: a struct from an older header, which ends before a field, is still
    * accepted (the fields it lacks take their defaults).

@@ -11,7 +11,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::decode::{Anchor, Prototype};
-use crate::ground::{lowest_per_square, GroundGrid};
+use crate::ground::{floor_per_square, GroundGrid};
 use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
@@ -853,9 +853,10 @@ fn unmark(m: u64) -> (usize, u64, f32) {
 }
 
 /// Points the first pass put on a ground class are checked against the ground under them:
-/// the lowest point put on a ground class within the same [`crate::config::GROUND_CELL`]
-/// square. One that lies more than `max_height` above it is associated again without the
-/// ground classes (its U probability too), and goes to a thing, another stuff class or U.
+/// the floor of the points put on a ground class within the same
+/// [`crate::config::GROUND_CELL`] square (their second-lowest: [`floor_per_square`]). One
+/// that lies more than `max_height` above it is associated again without the ground classes
+/// (its U probability too), and goes to a thing, another stuff class or U.
 /// With a thing clearance, a point put on a thing that lies less than the clearance above it
 /// is associated again without the things, and goes to a stuff class or U.
 ///
@@ -874,8 +875,8 @@ fn gate_ground(
     assert_eq!(out.len(), points.len());
     let squares = check.grid.len();
     let marks = &check.marks[..points.len()];
-    // The lowest ground point of each square (a thing's height is not the ground's).
-    let floor = lowest_per_square(marks, squares, |m| {
+    // The floor of each square's ground points (a thing's height is not the ground's).
+    let floor = floor_per_square(marks, squares, |m| {
         let (c, kind, z) = unmark(m.load(Relaxed));
         (
             c,
@@ -1390,9 +1391,9 @@ mod tests {
             prototypes: &[],
             gate: None,
         };
-        // (point, embedding): the first cell's ground at z = 0; in it a point 0.5 m up with
-        // the ground's own embedding, one whose runner-up is stuff 2, and one within the
-        // height; a point alone in another cell, which is its cell's own ground.
+        // (point, embedding): the first cell's ground at z = 0 (two points); in it a point
+        // 0.5 m up with the ground's own embedding, one whose runner-up is stuff 2, and one
+        // within the height; a point alone in another cell, which has no floor to be above.
         let cases: [([f32; 3], [f32; 2]); 6] = [
             ([0.5, 0.5, 0.0], [0.0, 0.0]),
             ([1.5, 0.5, 0.0], [0.0, 0.0]),
@@ -1489,13 +1490,16 @@ mod tests {
             .iter()
             .map(|a| a.assignment == Assignment::Stuff(1))
             .collect();
+        // The floor: the second-lowest ground point of the square (+∞ with fewer than two).
         let floor = |p: &[f32; 3]| {
-            points
+            let mut z: Vec<f32> = points
                 .iter()
                 .zip(&on_ground)
                 .filter(|(q, &g)| g && square(q) == square(p))
                 .map(|(q, _)| q[2])
-                .fold(f32::INFINITY, f32::min)
+                .collect();
+            z.sort_by(f32::total_cmp);
+            z.get(1).copied().unwrap_or(f32::INFINITY)
         };
         let floors: Vec<f32> = points.iter().map(floor).collect();
         let no_things = ThingSet {

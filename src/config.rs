@@ -92,7 +92,8 @@ pub struct InferenceConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_gate: Option<GroundGate>,
     /// Ground removal (not in the paper): where set, the unknown points that lie less than this
-    /// height (m) above the lowest point of their [`GROUND_CELL`] square are ground, not an
+    /// height (m) above the floor of their [`GROUND_CELL`] square (its second-lowest point,
+    /// see [`crate::ground::floor_per_square`]) are ground, not an
     /// object: DBSCAN does not cluster them, and each then joins a cluster only as a border
     /// point would (see [`crate::cluster::Dbscan::run_with_borders`]), or stays an unknown
     /// point without an instance. None: every unknown point is clustered, as in the paper
@@ -115,10 +116,11 @@ pub struct GroundGate {
     /// Names of the stuff classes that lie on the ground (road; sidewalk, parking or terrain
     /// where a model has them, never building or vegetation).
     pub classes: Vec<String>,
-    /// How high (m) above the lowest point that the association put on a ground class in its
-    /// ground cell (a [`GROUND_CELL`] square of the BEV plane) a point may go to one.
+    /// How high (m) above the floor of the points that the association put on a ground class
+    /// in its ground cell (a [`GROUND_CELL`] square of the BEV plane; the floor is their
+    /// second-lowest, see [`crate::ground::floor_per_square`]) a point may go to one.
     pub max_height: f32,
-    /// Where set, how high (m) above that lowest point a point must lie to go to a thing: one
+    /// Where set, how high (m) above that floor a point must lie to go to a thing: one
     /// put on a thing closer to the ground competes again without the things. None: things
     /// reach down to the ground.
     #[serde(default, skip_serializing_if = "Option::is_none")]

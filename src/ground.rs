@@ -1,7 +1,8 @@
 //! The ground under the points, for the two steps that are not in the paper and look at it:
 //! the ground gate of the association ([`crate::associate::GroundCheck`]) and the ground
 //! removal before the unknown points are clustered ([`Floor`]). Both split the region's BEV
-//! plane into [`GROUND_CELL`] squares and take a square's ground height from its lowest point.
+//! plane into [`GROUND_CELL`] squares and take a square's ground height from its lowest
+//! points ([`floor_per_square`]).
 
 use rayon::prelude::*;
 
@@ -55,47 +56,57 @@ impl GroundGrid {
     }
 }
 
-/// The lowest height in each of `squares` squares over `items`, `at` giving an item's square
-/// and height (+∞ for one that does not count): a grid per piece of the items on the pool,
-/// then the pieces' minima. Neighbouring items often share a square: the even and the odd ones
-/// take a grid each, so that each minimum waits on the one before the last.
-pub fn lowest_per_square<T: Sync>(
+/// The floor of each of `squares` squares over `items`, `at` giving an item's square and
+/// height (+∞ for one that does not count): the second-lowest height, so that one stray return
+/// below the ground (a LiDAR's multipath, or Sim4D's spurious points) does not lower a whole
+/// square's floor; +∞ where a square has fewer than two. A grid of the two lowest per piece
+/// of the items on the pool, then the pieces' merged. Neighbouring items often share a square:
+/// the even and the odd ones take a grid each, so that each update waits on the one before
+/// the last.
+pub fn floor_per_square<T: Sync>(
     items: &[T],
     squares: usize,
     at: impl Fn(&T) -> (usize, f32) + Sync,
 ) -> Vec<f32> {
+    // The two lowest of (a, b), a ≤ b, and z; or of two such pairs.
+    let add = |(a, b): (f32, f32), z: f32| (a.min(z), b.min(a.max(z)));
+    let merge = |(a, b): (f32, f32), (c, d): (f32, f32)| (a.min(c), b.min(d).min(a.max(c)));
     let piece = items.len().div_ceil(rayon::current_num_threads()).max(1);
+    let none = (f32::INFINITY, f32::INFINITY);
     items
         .par_chunks(piece)
         .map(|items| {
-            let mut g = vec![f32::INFINITY; 2 * squares];
+            let mut g = vec![none; 2 * squares];
             let (even, odd) = g.split_at_mut(squares);
             for pair in items.chunks(2) {
                 let (c, z) = at(&pair[0]);
-                even[c] = even[c].min(z);
+                even[c] = add(even[c], z);
                 if let Some(item) = pair.get(1) {
                     let (c, z) = at(item);
-                    odd[c] = odd[c].min(z);
+                    odd[c] = add(odd[c], z);
                 }
             }
             for (e, o) in even.iter_mut().zip(odd.iter()) {
-                *e = e.min(*o);
+                *e = merge(*e, *o);
             }
             g.truncate(squares);
             g
         })
         .reduce(
-            || vec![f32::INFINITY; squares],
+            || vec![none; squares],
             |mut a, b| {
                 for (x, y) in a.iter_mut().zip(b) {
-                    *x = x.min(y);
+                    *x = merge(*x, y);
                 }
                 a
             },
         )
+        .into_iter()
+        .map(|(_, second)| second)
+        .collect()
 }
 
-/// Ground removal (not in the paper): the height of the lowest point of each square, so that
+/// Ground removal (not in the paper): the floor of each square, so that
 /// the unknown points close above it, which are ground (a sidewalk, a verge, a road the
 /// network did not call road) and not an object, are not clustered but only attached to the
 /// clusters (see [`crate::cluster::Dbscan::run_with_borders`]).
@@ -105,17 +116,17 @@ pub fn lowest_per_square<T: Sync>(
 /// object that stands on them to one cluster of the whole surface.
 #[derive(Debug, Default)]
 pub struct Floor {
-    /// Per square: the lowest point's height (+∞ where a square has none).
+    /// Per square: its floor (see [`floor_per_square`]).
     heights: Vec<f32>,
 }
 
 impl Floor {
-    /// The lowest point of each square of `grid` among `points` (all inside its region).
+    /// The floor of each square of `grid` under `points` (all inside its region).
     pub fn measure(&mut self, grid: &GroundGrid, points: &[[f32; 3]]) {
-        self.heights = lowest_per_square(points, grid.len(), |p| (grid.square(p) as usize, p[2]));
+        self.heights = floor_per_square(points, grid.len(), |p| (grid.square(p) as usize, p[2]));
     }
 
-    /// Whether `p` lies less than `height` above the lowest point of its square.
+    /// Whether `p` lies less than `height` above its square's floor.
     #[inline]
     pub fn near(&self, grid: &GroundGrid, p: &[f32; 3], height: f32) -> bool {
         p[2] - self.heights[grid.square(p) as usize] < height
@@ -138,7 +149,7 @@ mod tests {
     }
 
     #[test]
-    fn the_floor_is_each_squares_lowest_point() {
+    fn the_floor_is_each_squares_second_lowest_point() {
         let g = GroundGrid::new([0.0, 4.0], [0.0, 2.0]);
         // Square 0: a sidewalk at 0.15 with an object on it; square 1: the road at 0.
         let pts: Vec<[f32; 3]> = (0..1000)
@@ -158,5 +169,14 @@ mod tests {
         assert!(!f.near(&g, &[1.0, 1.0, 0.3], 0.1));
         assert!(!f.near(&g, &[1.0, 1.0, 0.15], 0.0));
         assert!(f.near(&g, &[3.0, 1.0, 0.05], 0.1));
+        // One stray return below the road does not lower its floor; a second one does.
+        let stray = [3.0, 1.0, -0.3];
+        f.measure(&g, &[pts.clone(), vec![stray]].concat());
+        assert_eq!(f.heights, vec![0.15, 0.0]);
+        f.measure(&g, &[pts.clone(), vec![stray, [3.5, 0.5, -0.2]]].concat());
+        assert_eq!(f.heights, vec![0.15, -0.2]);
+        // A square with fewer than two points has no floor.
+        f.measure(&g, &[[1.0, 1.0, 0.0]]);
+        assert_eq!(f.heights, vec![f32::INFINITY; 2]);
     }
 }

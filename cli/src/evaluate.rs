@@ -57,7 +57,8 @@ pub struct PredictArgs {
 #[derive(clap::Args)]
 struct GroundArgs {
     /// Override the ground gate: a point the association puts on a ground class but that lies
-    /// more than this height (m) above the lowest such point of its 2 m ground cell competes
+    /// more than this height (m) above the floor of such points (their second-lowest) in its
+    /// 2 m ground cell competes
     /// again without the ground classes; `off` for none, as in the paper (methods that use the
     /// model).
     #[arg(long, value_parser = parse_metres)]
@@ -67,13 +68,13 @@ struct GroundArgs {
     #[arg(long, value_delimiter = ',')]
     ground_classes: Option<Vec<String>>,
     /// Override the ground gate's thing clearance: a point the association puts on a thing
-    /// but that lies less than this height (m) above the lowest ground-class point of its 2 m
+    /// but that lies less than this height (m) above the ground gate's floor of its 2 m
     /// ground cell competes again without the things; `off` for none (methods that use the
     /// model).
     #[arg(long, value_parser = parse_metres)]
     thing_clearance: Option<Metres>,
-    /// Override the ground removal: unknown points less than this height (m) above the lowest
-    /// point of their 2 m square are not clustered, and only join a cluster as border points;
+    /// Override the ground removal: unknown points less than this height (m) above the floor
+    /// (the second-lowest point) of their 2 m square are not clustered, and only join a cluster as border points;
     /// `off` for none, as in the paper (methods that use the model).
     #[arg(long, value_parser = parse_metres)]
     ground_removal: Option<Metres>,
