@@ -185,11 +185,18 @@ typedef struct {
    * The ground gate's thing clearance (not in the paper): a point the association puts on
    * a thing but that lies less than this height (m, ≥ 0) above the ground gate's floor of
    * its 2 m ground cell competes again without the things. 0: none. Negative: the
-   * model's setting. A clearance on a model without a ground gate is refused. The last
-   * field so far: a struct from an older header, which ends before a field, is still
-   * accepted (the fields it lacks take their defaults).
+   * model's setting. A clearance on a model without a ground gate is refused.
    */
   double thing_clearance;
+  /**
+   * The same for U (not in the paper): a point the association puts on U but that lies
+   * less than this height (m, ≥ 0) above the ground gate's floor competes again without U
+   * and the things, and goes to a stuff class. 0: none. Negative: the model's setting.
+   * Refused on a model without a ground gate. The last field so far: a struct from an older
+   * header, which ends before a field, is still accepted (the fields it lacks take their
+   * defaults).
+   */
+  double unknown_clearance;
 } osis_options;
 
 /**

@@ -812,6 +812,8 @@ pub struct GroundCheck<'a> {
     pub max_height: f32,
     /// See [`crate::config::GroundGate::thing_clearance`].
     pub thing_clearance: Option<f32>,
+    /// See [`crate::config::GroundGate::unknown_clearance`].
+    pub unknown_clearance: Option<f32>,
     /// The squares over the region, which holds every point.
     pub grid: GroundGrid,
     /// Scratch of at least one entry per point, kept by the caller from frame to frame: the
@@ -821,9 +823,9 @@ pub struct GroundCheck<'a> {
 }
 
 impl GroundCheck<'_> {
-    /// A point's mark: its square (the low 30 bits), whether it went to a ground class or (with
-    /// a clearance) to a thing (bits 30 and 31), and then its height (high half; +∞ if
-    /// neither).
+    /// A point's mark: its square (the low 29 bits), whether it went to a ground class or
+    /// (with their clearances) to a thing or to U (bits 29–31), and then its height (high
+    /// half; +∞ if none of these).
     #[inline]
     fn mark(&self, p: &[f32; 3], a: &Association) -> u64 {
         let kind = match a.assignment {
@@ -831,6 +833,7 @@ impl GroundCheck<'_> {
                 MARK_GROUND
             }
             Assignment::Thing(_) if self.thing_clearance.is_some() => MARK_THING,
+            Assignment::Unknown if self.unknown_clearance.is_some() => MARK_UNKNOWN,
             _ => 0,
         };
         let z = if kind != 0 { p[2] } else { f32::INFINITY };
@@ -838,16 +841,17 @@ impl GroundCheck<'_> {
     }
 }
 
-/// A mark's flags: the point went to a ground class, or to a thing.
-const MARK_GROUND: u64 = 1 << 30;
-const MARK_THING: u64 = 1 << 31;
+/// A mark's flags: the point went to a ground class, to a thing, or to U.
+const MARK_GROUND: u64 = 1 << 29;
+const MARK_THING: u64 = 1 << 30;
+const MARK_UNKNOWN: u64 = 1 << 31;
 
 /// A mark's square, its kind (one of the flags or 0) and height.
 #[inline]
 fn unmark(m: u64) -> (usize, u64, f32) {
     (
         (m & (MARK_GROUND - 1)) as usize,
-        m & (MARK_GROUND | MARK_THING),
+        m & (MARK_GROUND | MARK_THING | MARK_UNKNOWN),
         f32::from_bits((m >> 32) as u32),
     )
 }
@@ -858,7 +862,10 @@ fn unmark(m: u64) -> (usize, u64, f32) {
 /// that lies more than `max_height` above it is associated again without the ground classes
 /// (its U probability too), and goes to a thing, another stuff class or U.
 /// With a thing clearance, a point put on a thing that lies less than the clearance above it
-/// is associated again without the things, and goes to a stuff class or U.
+/// is associated again without the things, and goes to a stuff class or U; with an unknown
+/// clearance, a point put on U that lies less than that above it is associated again without
+/// U and the things, and goes to a stuff class (or stays where it was, if no stuff class
+/// scores: a non-finite embedding).
 ///
 /// (On the Sim4D `val` splits the points the network put on the road lay within 0.037 m of
 /// their cell's lowest in 95 % of cases, and the unknown objects' points it put there 0.12 m
@@ -892,37 +899,43 @@ fn gate_ground(
     // piece, a block at a time: every index is stored, and the count moves past the ones
     // found (a height of +∞, neither kind, is never high; a square without ground has no
     // floor to be close to).
-    let clearance = check.thing_clearance.unwrap_or(f32::NEG_INFINITY);
-    let (high, low): (Vec<usize>, Vec<usize>) = marks
+    let none = f32::NEG_INFINITY;
+    let (thing_c, unknown_c) = (
+        check.thing_clearance.unwrap_or(none),
+        check.unknown_clearance.unwrap_or(none),
+    );
+    let (high, low, low_u): (Vec<usize>, Vec<usize>, Vec<usize>) = marks
         .par_chunks(piece)
         .enumerate()
         .map(|(k, marks)| {
-            let (mut high, mut low) = (Vec::new(), Vec::new());
+            let (mut high, mut low, mut low_u) = (Vec::new(), Vec::new(), Vec::new());
             const BLOCK: usize = 1024;
-            let (mut hb, mut lb) = ([0usize; BLOCK], [0usize; BLOCK]);
+            let (mut hb, mut lb, mut ub) = ([0usize; BLOCK], [0usize; BLOCK], [0usize; BLOCK]);
             for (b, block) in marks.chunks(BLOCK).enumerate() {
-                let (mut nh, mut nl) = (0, 0);
+                let (mut nh, mut nl, mut nu) = (0, 0, 0);
                 for (i, m) in block.iter().enumerate() {
                     let (c, kind, z) = unmark(m.load(Relaxed));
                     let above = z - floor[c];
-                    hb[nh] = k * piece + b * BLOCK + i;
-                    lb[nl] = k * piece + b * BLOCK + i;
+                    let floored = floor[c] != f32::INFINITY;
+                    let at = k * piece + b * BLOCK + i;
+                    (hb[nh], lb[nl], ub[nu]) = (at, at, at);
                     nh += usize::from(kind == MARK_GROUND && above > check.max_height);
-                    nl += usize::from(
-                        kind == MARK_THING && floor[c] != f32::INFINITY && above < clearance,
-                    );
+                    nl += usize::from(kind == MARK_THING && floored && above < thing_c);
+                    nu += usize::from(kind == MARK_UNKNOWN && floored && above < unknown_c);
                 }
                 high.extend_from_slice(&hb[..nh]);
                 low.extend_from_slice(&lb[..nl]);
+                low_u.extend_from_slice(&ub[..nu]);
             }
-            (high, low)
+            (high, low, low_u)
         })
         .reduce(
-            || (Vec::new(), Vec::new()),
-            |(mut h, mut l), (h2, l2)| {
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(mut h, mut l, mut u), (h2, l2, u2)| {
                 h.extend(h2);
                 l.extend(l2);
-                (h, l)
+                u.extend(u2);
+                (h, l, u)
             },
         );
     // The high ones without the ground classes: the stuff prototypes that stay, and their
@@ -931,9 +944,16 @@ fn gate_ground(
         .filter(|&s| !check.ground[s as usize])
         .collect();
     let others: Vec<Prototype> = kept.iter().map(|&s| stuff[s as usize].clone()).collect();
-    again(step, points, embeddings, &high, &others, out, |s| {
-        kept[s as usize]
-    });
+    again(
+        step,
+        points,
+        embeddings,
+        &high,
+        &others,
+        out,
+        |s| kept[s as usize],
+        false,
+    );
     // The low ones without the things.
     let no_things = ThingSet {
         centers: &[],
@@ -945,11 +965,37 @@ fn gate_ground(
         candidates: None,
         ..*step
     };
-    again(&stuff_only, points, embeddings, &low, stuff, out, |s| s);
+    again(
+        &stuff_only,
+        points,
+        embeddings,
+        &low,
+        stuff,
+        out,
+        |s| s,
+        false,
+    );
+    // The low unknown ones without U and the things.
+    let ground_only = Step {
+        unknown_score: f32::NEG_INFINITY,
+        ..stuff_only
+    };
+    again(
+        &ground_only,
+        points,
+        embeddings,
+        &low_u,
+        stuff,
+        out,
+        |s| s,
+        true,
+    );
 }
 
 /// Associate the points `which` again with `step` against `stuff` (stuff index s being the
-/// full list's `index(s)`), over their first assignments in `out`.
+/// full list's `index(s)`), over their first assignments in `out`; with `keep_unknown`, a point
+/// that goes to U keeps its first assignment.
+#[allow(clippy::too_many_arguments)]
 fn again(
     step: &Step,
     points: &[[f32; 3]],
@@ -958,6 +1004,7 @@ fn again(
     stuff: &[Prototype],
     out: &mut [Association],
     index: impl Fn(u32) -> u32,
+    keep_unknown: bool,
 ) {
     if which.is_empty() {
         return;
@@ -972,8 +1019,10 @@ fn again(
     let mut again = Vec::new();
     one_pass(step, &pts, &emb, stuff, None, &mut again);
     for (&i, mut a) in which.iter().zip(again) {
-        if let Assignment::Stuff(s) = a.assignment {
-            a.assignment = Assignment::Stuff(index(s));
+        match a.assignment {
+            Assignment::Stuff(s) => a.assignment = Assignment::Stuff(index(s)),
+            Assignment::Unknown if keep_unknown => continue,
+            _ => {}
         }
         out[i] = a;
     }
@@ -1417,6 +1466,7 @@ mod tests {
             ground: &[false, true, false],
             max_height: 0.1,
             thing_clearance: None,
+            unknown_clearance: None,
             grid: GroundGrid::new([-4.0, 8.0], [-4.0, 8.0]),
             marks: &marks,
         };
@@ -1447,15 +1497,18 @@ mod tests {
     fn the_ground_gate_matches_associating_the_high_and_low_points_on_their_own() {
         // Many anchors (the k-nearest look-up of the whole frame serves the second pass), three
         // stuff classes of which the middle one lies on the ground, heights up to 0.3 m; with
-        // and without a thing clearance.
+        // and without the clearances. Point 0, on the ground with a NaN embedding, goes to U,
+        // and no stuff class scores it when it competes again.
         let mut rng = crate::rng::SplitMix64::new(33);
         let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
         let f = 8;
-        let n = 4000;
-        let points: Vec<[f32; 3]> = (0..n)
+        let n = 8000;
+        let mut points: Vec<[f32; 3]> = (0..n)
             .map(|_| [v(-30.0, 30.0), v(-30.0, 30.0), v(0.0, 0.3)])
             .collect();
-        let emb: Vec<f32> = (0..n * f).map(|_| v(-1.0, 1.0)).collect();
+        let mut emb: Vec<f32> = (0..n * f).map(|_| v(-1.0, 1.0)).collect();
+        points[0][2] = 0.0;
+        emb[..f].fill(f32::NAN);
         let proto = |v: &mut dyn FnMut(f64, f64) -> f32| Prototype {
             mu: (0..f).map(|_| v(-1.0, 1.0)).collect(),
             log_var: v(-0.5, 0.5),
@@ -1473,7 +1526,7 @@ mod tests {
             prototypes: &protos,
             gate: None,
         };
-        let (k, h, unknown) = (2, 0.1, -3.0);
+        let (k, h, unknown) = (2, 0.1, -2.0);
         let marks: Vec<AtomicU64> = (0..n).map(|_| AtomicU64::new(0)).collect();
         // The reference's plain association and the floor of each 2 m square by brute force.
         let mut plain = Vec::new();
@@ -1507,32 +1560,49 @@ mod tests {
             prototypes: &[],
             gate: None,
         };
-        // The points `which` associated on their own, against `things` and `stuff` (whose s is
-        // the full list's `index[s]`), over `want`.
+        // The points `which` associated on their own, against `things`, `stuff` (whose s is
+        // the full list's `index[s]`) and a U of `u`, over `want`; where U wins with `u` = −∞,
+        // a point keeps its first association.
         let again = |want: &mut [Association],
                      which: &[usize],
                      things: &ThingSet,
                      stuff: &[Prototype],
-                     index: &[u32]| {
+                     index: &[u32],
+                     u: f32| {
             let pts: Vec<[f32; 3]> = which.iter().map(|&i| points[i]).collect();
             let sub: Vec<f32> = which
                 .iter()
                 .flat_map(|&i| emb[i * f..(i + 1) * f].to_vec())
                 .collect();
             let mut again = Vec::new();
-            associate(&pts, &sub, f, things, stuff, unknown, k, None, &mut again);
+            associate(&pts, &sub, f, things, stuff, u, k, None, &mut again);
             for (&i, mut a) in which.iter().zip(again) {
-                if let Assignment::Stuff(s) = a.assignment {
-                    a.assignment = Assignment::Stuff(index[s as usize]);
+                match a.assignment {
+                    Assignment::Stuff(s) => a.assignment = Assignment::Stuff(index[s as usize]),
+                    Assignment::Unknown if u == f32::NEG_INFINITY => continue,
+                    _ => {}
                 }
                 want[i] = a;
             }
         };
+        // The points of `kind` within `c` of their floor.
+        let near_floor = |kind: fn(&Assignment) -> bool, c: f32| -> Vec<usize> {
+            (0..n)
+                .filter(|&i| {
+                    kind(&plain[i].assignment)
+                        && floors[i].is_finite()
+                        && points[i][2] - floors[i] < c
+                })
+                .collect()
+        };
+        // Few points go to U here: the unknown clearance is wider, so that enough are near.
         for clearance in [None, Some(0.05)] {
+            let unknown_clearance = clearance.map(|c| 4.0 * c);
             let check = GroundCheck {
                 ground: &[false, true, false],
                 max_height: h,
                 thing_clearance: clearance,
+                unknown_clearance,
                 grid: GroundGrid::new([-30.0, 30.0], [-30.0, 30.0]),
                 marks: &marks,
             };
@@ -1554,7 +1624,7 @@ mod tests {
                 .filter(|&i| on_ground[i] && points[i][2] - floors[i] > h)
                 .collect();
             let others = [stuff[0].clone(), stuff[2].clone()];
-            again(&mut want, &high, &things, &others, &[0, 2]);
+            again(&mut want, &high, &things, &others, &[0, 2], unknown);
             let ground = on_ground.iter().filter(|&&g| g).count();
             assert!(
                 high.len() > 50 && high.len() < ground,
@@ -1562,13 +1632,7 @@ mod tests {
                 high.len()
             );
             if let Some(c) = clearance {
-                let low: Vec<usize> = (0..n)
-                    .filter(|&i| {
-                        matches!(plain[i].assignment, Assignment::Thing(_))
-                            && floors[i].is_finite()
-                            && points[i][2] - floors[i] < c
-                    })
-                    .collect();
+                let low = near_floor(|a| matches!(a, Assignment::Thing(_)), c);
                 let things_won = plain
                     .iter()
                     .filter(|a| matches!(a.assignment, Assignment::Thing(_)))
@@ -1578,10 +1642,27 @@ mod tests {
                     "{} of {things_won}",
                     low.len()
                 );
-                again(&mut want, &low, &no_things, &stuff, &[0, 1, 2]);
+                again(&mut want, &low, &no_things, &stuff, &[0, 1, 2], unknown);
                 assert!(low
                     .iter()
                     .any(|&i| want[i].assignment == Assignment::Stuff(1)));
+                // And the low unknown points without U and the things.
+                let u_won = plain
+                    .iter()
+                    .filter(|a| a.assignment == Assignment::Unknown)
+                    .count();
+                let low_u = near_floor(|a| *a == Assignment::Unknown, 4.0 * c);
+                assert!(
+                    low_u.len() > 20 && low_u.len() < u_won,
+                    "{} of {u_won}",
+                    low_u.len()
+                );
+                let inf = f32::NEG_INFINITY;
+                again(&mut want, &low_u, &no_things, &stuff, &[0, 1, 2], inf);
+                assert!(low_u.contains(&0) && want[0] == plain[0]);
+                assert!(low_u
+                    .iter()
+                    .all(|&i| i == 0 || matches!(want[i].assignment, Assignment::Stuff(_))));
             }
             for (i, (g, w)) in got.iter().zip(&want).enumerate() {
                 assert_eq!(g.assignment, w.assignment, "point {i}");

@@ -125,6 +125,11 @@ pub struct GroundGate {
     /// reach down to the ground.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub thing_clearance: Option<f32>,
+    /// Where set, the same for U: a point put on U that lies less than this (m) above the floor
+    /// competes again without U and the things, and goes to a stuff class. None: U reaches
+    /// down to the ground.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unknown_clearance: Option<f32>,
 }
 
 /// Edge (m) of the BEV squares over which the ground gate and the ground removal take the
@@ -235,6 +240,14 @@ impl InferenceConfig {
             if let Some(c) = g.thing_clearance.filter(|c| !(c.is_finite() && *c >= 0.0)) {
                 return bad(format!(
                     "ground_gate.thing_clearance must be finite and ≥ 0, got {c}"
+                ));
+            }
+            if let Some(c) = g
+                .unknown_clearance
+                .filter(|c| !(c.is_finite() && *c >= 0.0))
+            {
+                return bad(format!(
+                    "ground_gate.unknown_clearance must be finite and ≥ 0, got {c}"
                 ));
             }
         }
@@ -616,6 +629,7 @@ mod tests {
             classes: classes.iter().map(|c| c.to_string()).collect(),
             max_height,
             thing_clearance: None,
+            unknown_clearance: None,
         };
         // Files written before the field existed have none.
         assert!(!c.to_json().contains("ground_gate"));
@@ -646,9 +660,16 @@ mod tests {
             (
                 GroundGate {
                     thing_clearance: Some(f32::INFINITY),
-                    ..with_clearance
+                    ..with_clearance.clone()
                 },
                 "thing_clearance",
+            ),
+            (
+                GroundGate {
+                    unknown_clearance: Some(f32::NAN),
+                    ..with_clearance
+                },
+                "unknown_clearance",
             ),
         ] {
             c.inference.ground_gate = Some(bad);

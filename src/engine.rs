@@ -403,6 +403,7 @@ impl Session {
             ground: &ground,
             max_height: gate.max_height,
             thing_clearance: gate.thing_clearance,
+            unknown_clearance: gate.unknown_clearance,
             grid,
             marks: &fr.ground_marks,
         });

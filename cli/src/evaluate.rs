@@ -73,6 +73,12 @@ struct GroundArgs {
     /// model).
     #[arg(long, value_parser = parse_metres)]
     thing_clearance: Option<Metres>,
+    /// Override the ground gate's unknown clearance: a point the association puts on U but
+    /// that lies less than this height (m) above the ground gate's floor of its 2 m ground
+    /// cell competes again without U and the things; `off` for none (methods that use the
+    /// model).
+    #[arg(long, value_parser = parse_metres)]
+    unknown_clearance: Option<Metres>,
     /// Override the ground removal: unknown points less than this height (m) above the floor
     /// (the second-lowest point) of their 2 m square are not clustered, and only join a cluster as border points;
     /// `off` for none, as in the paper (methods that use the model).
@@ -86,26 +92,25 @@ impl GroundArgs {
         let own = model.and_then(|m| m.config().inference.ground_gate.clone());
         let bad = |m: &str| Err(osis::Error::InvalidArgument(m.into()));
         let none = "the model has no ground gate: give --ground-height and --ground-classes";
-        match (
-            self.ground_height,
-            &self.ground_classes,
-            self.thing_clearance,
-        ) {
-            (None, None, None) => Ok(None),
-            (Some(Metres(None)), None, None) => Ok(Some(None)),
+        let clearances = (self.thing_clearance, self.unknown_clearance);
+        match (self.ground_height, &self.ground_classes, clearances) {
+            (None, None, (None, None)) => Ok(None),
+            (Some(Metres(None)), None, (None, None)) => Ok(Some(None)),
             (Some(Metres(None)), _, _) => {
-                bad("--ground-classes or --thing-clearance with --ground-height off")
+                bad("--ground-classes or a clearance with --ground-height off")
             }
-            (h, classes, clearance) => {
+            (h, classes, (thing, unknown)) => {
                 let max_height = match (h, &own) {
                     (Some(Metres(Some(h))), _) => h,
                     (_, Some(g)) => g.max_height,
                     _ => return bad(none),
                 };
-                let thing_clearance = match (clearance, &own) {
-                    (Some(Metres(c)), _) => c,
-                    (None, g) => g.as_ref().and_then(|g| g.thing_clearance),
+                // A clearance given, or the model's.
+                let clearance = |given: Option<Metres>, of: fn(&GroundGate) -> Option<f32>| {
+                    given.map_or_else(|| own.as_ref().and_then(of), |Metres(c)| c)
                 };
+                let thing_clearance = clearance(thing, |g| g.thing_clearance);
+                let unknown_clearance = clearance(unknown, |g| g.unknown_clearance);
                 let classes = match (classes, own) {
                     (Some(c), _) => c.clone(),
                     (None, Some(g)) => g.classes,
@@ -115,6 +120,7 @@ impl GroundArgs {
                     classes,
                     max_height,
                     thing_clearance,
+                    unknown_clearance,
                 })))
             }
         }
@@ -296,15 +302,20 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         None => println!("box gate: off"),
     }
     match &report.ground_gate {
-        Some(g) => println!(
-            "ground gate: {} up to {} m above the ground; things {}",
-            g.classes.join(", "),
-            g.max_height,
-            g.thing_clearance
-                .map_or("down to the ground".into(), |c| format!(
-                    "from {c} m above it"
-                ))
-        ),
+        Some(g) => {
+            let from = |c: Option<f32>| {
+                c.map_or("down to the ground".into(), |c| {
+                    format!("from {c} m above it")
+                })
+            };
+            println!(
+                "ground gate: {} up to {} m above the ground; things {}; U {}",
+                g.classes.join(", "),
+                g.max_height,
+                from(g.thing_clearance),
+                from(g.unknown_clearance)
+            )
+        }
         None => println!("ground gate: off"),
     }
     match report.ground_removal {

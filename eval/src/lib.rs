@@ -550,6 +550,7 @@ mod tests {
                 classes: vec!["road".into()],
                 max_height: 0.1,
                 thing_clearance: Some(0.05),
+                unknown_clearance: None,
             })),
             ground_removal: Some(Some(0.25)),
         };
@@ -622,6 +623,7 @@ mod tests {
                         classes: vec!["road".into()],
                         max_height: f32::INFINITY,
                         thing_clearance: None,
+                        unknown_clearance: None,
                     })),
                     ..Overrides::default()
                 },

@@ -80,6 +80,7 @@ fn shortest_gate<S: serde::Serializer>(
                 "classes": g.classes,
                 "max_height": short(g.max_height),
                 "thing_clearance": g.thing_clearance.map(short),
+                "unknown_clearance": g.unknown_clearance.map(short),
             })
         })
         .serialize(s)

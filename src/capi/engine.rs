@@ -6,7 +6,7 @@ use std::sync::Arc;
 use super::result::osis_result;
 use super::{boundary, boundary_value, fail, null_arg, set_last_error};
 use super::{OSIS_ERR_POISONED, OSIS_OK};
-use crate::config::InferenceConfig;
+use crate::config::{GroundGate, InferenceConfig};
 use crate::engine::{Model, Session};
 use crate::error::Error;
 
@@ -58,10 +58,15 @@ pub struct osis_options {
     /// The ground gate's thing clearance (not in the paper): a point the association puts on
     /// a thing but that lies less than this height (m, ≥ 0) above the ground gate's floor of
     /// its 2 m ground cell competes again without the things. 0: none. Negative: the
-    /// model's setting. A clearance on a model without a ground gate is refused. The last
-    /// field so far: a struct from an older header, which ends before a field, is still
-    /// accepted (the fields it lacks take their defaults).
+    /// model's setting. A clearance on a model without a ground gate is refused.
     pub thing_clearance: f64,
+    /// The same for U (not in the paper): a point the association puts on U but that lies
+    /// less than this height (m, ≥ 0) above the ground gate's floor competes again without U
+    /// and the things, and goes to a stuff class. 0: none. Negative: the model's setting.
+    /// Refused on a model without a ground gate. The last field so far: a struct from an older
+    /// header, which ends before a field, is still accepted (the fields it lacks take their
+    /// defaults).
+    pub unknown_clearance: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -116,6 +121,7 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     ground_height: -1.0,
     ground_removal: -1.0,
     thing_clearance: -1.0,
+    unknown_clearance: -1.0,
 };
 
 /// Size of the options struct before `thing_box_margin` (the one with `threads` last).
@@ -130,6 +136,9 @@ const OPTIONS_V0_4_SIZE: usize = std::mem::offset_of!(osis_options, ground_remov
 /// Size of the options struct before `thing_clearance` (the one with `ground_removal` last).
 #[cfg(test)]
 const OPTIONS_V0_5_SIZE: usize = std::mem::offset_of!(osis_options, thing_clearance);
+/// Size of the options struct before `unknown_clearance` (the one with `thing_clearance` last).
+#[cfg(test)]
+const OPTIONS_V0_6_SIZE: usize = std::mem::offset_of!(osis_options, unknown_clearance);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -234,19 +243,29 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     if v.is_nan() || v >= 0.0 {
         inf.ground_removal = (v != 0.0).then_some(v as f32);
     }
-    let v = o.thing_clearance;
-    if v.is_nan() || v > 0.0 {
+    // The gate's clearances: a height, 0 for none, negative for the model's; refused without
+    // a gate of the model's.
+    type Field = fn(&mut GroundGate) -> &mut Option<f32>;
+    let clearances: [(f64, &str, Field); 2] = [
+        (o.thing_clearance, "thing_clearance", |g| {
+            &mut g.thing_clearance
+        }),
+        (o.unknown_clearance, "unknown_clearance", |g| {
+            &mut g.unknown_clearance
+        }),
+    ];
+    for (v, name, field) in clearances {
+        if !(v.is_nan() || v >= 0.0) {
+            continue;
+        }
         match &mut inf.ground_gate {
-            Some(g) => g.thing_clearance = Some(v as f32),
-            None => {
+            Some(g) => *field(g) = (v != 0.0).then_some(v as f32),
+            None if v != 0.0 => {
                 return Err(Error::InvalidArgument(format!(
-                    "options.thing_clearance is {v}, but the model has no ground gate: its config names the ground classes (0 or negative here)"
+                    "options.{name} is {v}, but the model has no ground gate: its config names the ground classes (0 or negative here)"
                 )))
             }
-        }
-    } else if v == 0.0 {
-        if let Some(g) = &mut inf.ground_gate {
-            g.thing_clearance = None;
+            None => {}
         }
     }
     inf.validate().map_err(|e| {
@@ -638,6 +657,7 @@ mod tests {
             classes: vec!["road".into()],
             max_height: 0.1,
             thing_clearance: Some(0.05),
+            unknown_clearance: Some(0.02),
         });
         cfg.inference.ground_removal = Some(0.25);
         let m = Model::from_weights(&crate::weights::Weights::random(&cfg, 1).unwrap()).unwrap();
@@ -762,6 +782,30 @@ mod tests {
         assert_eq!(clearance(&m, &o), Some(0.05));
         o.struct_size = std::mem::size_of::<osis_options>();
         o.thing_clearance = -1.0;
+        // The unknown clearance, the same way.
+        let unknown = |m: &Model, o: &osis_options| {
+            apply_options(m, o)
+                .unwrap()
+                .inference
+                .ground_gate
+                .and_then(|g| g.unknown_clearance)
+        };
+        for (v, want) in [(0.03, Some(0.03)), (0.0, None), (-1.0, Some(0.02))] {
+            o.unknown_clearance = v;
+            assert_eq!(unknown(&m, &o), want, "{v}");
+        }
+        for bad in [f64::NAN, f64::INFINITY] {
+            o.unknown_clearance = bad;
+            assert!(refused(&m, &o, "unknown_clearance"));
+        }
+        o.unknown_clearance = 0.02;
+        assert!(refused(&plain, &o, "no ground gate"));
+        o.unknown_clearance = 0.0;
+        assert_eq!(unknown(&plain, &o), None);
+        o.struct_size = OPTIONS_V0_6_SIZE;
+        assert_eq!(unknown(&m, &o), Some(0.02));
+        o.struct_size = std::mem::size_of::<osis_options>();
+        o.unknown_clearance = -1.0;
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();

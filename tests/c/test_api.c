@@ -177,6 +177,9 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.thing_clearance = 0.05; /* the ground gate's: this model has none */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "thing_clearance");
     osis_options_default(&o);
+    o.unknown_clearance = 0.02; /* the same */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "unknown_clearance");
+    osis_options_default(&o);
     o.ground_removal = INFINITY; /* a height, or 0 for none */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_removal");
     osis_options_default(&o);

@@ -60,6 +60,7 @@ class _Options(ctypes.Structure):
         ("ground_height", ctypes.c_double),
         ("ground_removal", ctypes.c_double),
         ("thing_clearance", ctypes.c_double),
+        ("unknown_clearance", ctypes.c_double),
     ]
 
 

@@ -86,6 +86,10 @@ def test_bad_input_raises_with_code_and_engine_survives():
     assert "thing_clearance" in e.value.message
     osis.Engine(WEIGHTS, thing_clearance=0.0)
     with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, unknown_clearance=0.02)
+    assert "unknown_clearance" in e.value.message
+    osis.Engine(WEIGHTS, unknown_clearance=0.0)
+    with pytest.raises(osis.OsisError) as e:
         osis.Model(data=b"not a weights file at all")
     assert e.value.name == "OSIS_ERR_BAD_WEIGHTS"
 
@@ -93,7 +97,8 @@ def test_bad_input_raises_with_code_and_engine_survives():
 def test_the_options_struct_is_the_librarys():
     o = osis._default_options()
     assert o.struct_size == osis.ctypes.sizeof(osis._Options)
-    assert (o.thing_box_margin, o.ground_height, o.ground_removal, o.thing_clearance) == (-1.0,) * 4
+    assert (o.thing_box_margin, o.ground_height, o.ground_removal, o.thing_clearance,
+            o.unknown_clearance) == (-1.0,) * 5
 
 
 def test_dbscan_matches_a_numpy_reference():
