@@ -132,6 +132,10 @@ pub struct GroundGate {
     pub unknown_clearance: Option<f32>,
 }
 
+/// The widest x or y span (m) of a region: its [`GROUND_CELL`] squares then number at most
+/// 2.5·10^7, which the ground gate's marks hold (29 bits).
+pub const MAX_ROI_SPAN: f32 = 10_000.0;
+
 /// Edge (m) of the BEV squares over which the ground gate and the ground removal take the
 /// ground's height: the one of 1, 2 and 4 m that scored best for the gate on `val`
 /// (`docs/results.md`).
@@ -470,6 +474,12 @@ impl ModelConfig {
             }
         }
         for (axis, r) in [("x", self.roi.x), ("y", self.roi.y)] {
+            if r[1] - r[0] > MAX_ROI_SPAN {
+                return bad(format!(
+                    "roi.{axis} spans {} m, more than {MAX_ROI_SPAN} m",
+                    r[1] - r[0]
+                ));
+            }
             let cells = (r[1] - r[0]) / self.voxel_size;
             let n = cells.round();
             if (cells - n).abs() > 1e-3 || n < GRID_MULTIPLE as f32 {
@@ -609,6 +619,10 @@ mod tests {
         c.roi.x = [-40.0, 41.0];
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("roi.x"), "{e}");
+        c.roi.x = [-40.0, 40.0];
+        c.roi.y = [-6000.0, 6000.0];
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("roi.y spans 12000 m"), "{e}");
         let mut c = ModelConfig::default_preset();
         c.classes.retain(|c| c.kind == ClassKind::Stuff);
         assert!(c

@@ -18,7 +18,8 @@ pub struct GroundGrid {
 }
 
 impl GroundGrid {
-    /// The squares that cover `x` × `y` (at least one along each).
+    /// The squares that cover `x` × `y` (at least one along each; a model's region, whose
+    /// spans [`crate::config::MAX_ROI_SPAN`] bounds, has at most 2.5·10^7).
     pub fn new(x: [f32; 2], y: [f32; 2]) -> Self {
         let n = |r: [f32; 2]| (((r[1] - r[0]) / GROUND_CELL).ceil() as usize).max(1);
         Self {
