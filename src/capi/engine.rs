@@ -724,13 +724,6 @@ mod tests {
                 .ground_gate
                 .map(|g| (g.classes, g.max_height))
         };
-        let clearance = |m: &Model, o: &osis_options| {
-            apply_options(m, o)
-                .unwrap()
-                .inference
-                .ground_gate
-                .and_then(|g| g.thing_clearance)
-        };
         let road = || vec!["road".to_string()];
         for (v, want) in [(0.2, Some(0.2)), (f64::INFINITY, None), (-1.0, Some(0.1))] {
             o.ground_height = v;
@@ -763,49 +756,52 @@ mod tests {
         assert_eq!(removal(&o), Some(0.25));
         o.struct_size = std::mem::size_of::<osis_options>();
         o.ground_removal = -1.0;
-        // The thing clearance: a height, none (0), or the model's (negative); refused by name
-        // when bad, or on a model without a ground gate; the struct before it keeps the
+        // The gate's clearances: a height, none (0), or the model's (negative); refused by name
+        // when bad, or on a model without a ground gate; the struct before each keeps the
         // model's.
-        for (v, want) in [(0.1, Some(0.1)), (0.0, None), (-1.0, Some(0.05))] {
-            o.thing_clearance = v;
-            assert_eq!(clearance(&m, &o), want, "{v}");
+        type Field = fn(&mut osis_options) -> &mut f64;
+        type Got = fn(&GroundGate) -> Option<f32>;
+        let clearances: [(&str, Field, Got, f32, usize); 2] = [
+            (
+                "thing_clearance",
+                |o| &mut o.thing_clearance,
+                |g| g.thing_clearance,
+                0.05,
+                OPTIONS_V0_5_SIZE,
+            ),
+            (
+                "unknown_clearance",
+                |o| &mut o.unknown_clearance,
+                |g| g.unknown_clearance,
+                0.02,
+                OPTIONS_V0_6_SIZE,
+            ),
+        ];
+        for (name, field, got, own, before) in clearances {
+            let clearance = |m: &Model, o: &osis_options| {
+                apply_options(m, o)
+                    .unwrap()
+                    .inference
+                    .ground_gate
+                    .and_then(|g| got(&g))
+            };
+            for (v, want) in [(0.1, Some(0.1)), (0.0, None), (-1.0, Some(own))] {
+                *field(&mut o) = v;
+                assert_eq!(clearance(&m, &o), want, "{name} {v}");
+            }
+            for bad in [f64::NAN, f64::INFINITY] {
+                *field(&mut o) = bad;
+                assert!(refused(&m, &o, name));
+            }
+            *field(&mut o) = own as f64;
+            assert!(refused(&plain, &o, "no ground gate"));
+            *field(&mut o) = 0.0;
+            assert_eq!(clearance(&plain, &o), None);
+            o.struct_size = before;
+            assert_eq!(clearance(&m, &o), Some(own));
+            o.struct_size = std::mem::size_of::<osis_options>();
+            *field(&mut o) = -1.0;
         }
-        for bad in [f64::NAN, f64::INFINITY] {
-            o.thing_clearance = bad;
-            assert!(refused(&m, &o, "thing_clearance"));
-        }
-        o.thing_clearance = 0.05;
-        assert!(refused(&plain, &o, "no ground gate"));
-        o.thing_clearance = 0.0;
-        assert_eq!(clearance(&plain, &o), None);
-        o.struct_size = OPTIONS_V0_5_SIZE;
-        assert_eq!(clearance(&m, &o), Some(0.05));
-        o.struct_size = std::mem::size_of::<osis_options>();
-        o.thing_clearance = -1.0;
-        // The unknown clearance, the same way.
-        let unknown = |m: &Model, o: &osis_options| {
-            apply_options(m, o)
-                .unwrap()
-                .inference
-                .ground_gate
-                .and_then(|g| g.unknown_clearance)
-        };
-        for (v, want) in [(0.03, Some(0.03)), (0.0, None), (-1.0, Some(0.02))] {
-            o.unknown_clearance = v;
-            assert_eq!(unknown(&m, &o), want, "{v}");
-        }
-        for bad in [f64::NAN, f64::INFINITY] {
-            o.unknown_clearance = bad;
-            assert!(refused(&m, &o, "unknown_clearance"));
-        }
-        o.unknown_clearance = 0.02;
-        assert!(refused(&plain, &o, "no ground gate"));
-        o.unknown_clearance = 0.0;
-        assert_eq!(unknown(&plain, &o), None);
-        o.struct_size = OPTIONS_V0_6_SIZE;
-        assert_eq!(unknown(&m, &o), Some(0.02));
-        o.struct_size = std::mem::size_of::<osis_options>();
-        o.unknown_clearance = -1.0;
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();
