@@ -895,10 +895,10 @@ fn gate_ground(
         )
     });
     let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
-    // The ground points high above their floor and the thing points close above it, piece by
-    // piece, a block at a time: every index is stored, and the count moves past the ones
-    // found (a height of +∞, neither kind, is never high; a square without ground has no
-    // floor to be close to).
+    // The ground points high above their floor and the thing and unknown points close above
+    // it, piece by piece, a block at a time: every index is stored, and each count moves past
+    // the ones found (a height of +∞, none of these kinds, is never high; a square without
+    // ground has no floor to be close to).
     let none = f32::NEG_INFINITY;
     let (thing_c, unknown_c) = (
         check.thing_clearance.unwrap_or(none),
@@ -944,16 +944,9 @@ fn gate_ground(
         .filter(|&s| !check.ground[s as usize])
         .collect();
     let others: Vec<Prototype> = kept.iter().map(|&s| stuff[s as usize].clone()).collect();
-    again(
-        step,
-        points,
-        embeddings,
-        &high,
-        &others,
-        out,
-        |s| kept[s as usize],
-        false,
-    );
+    again(step, points, embeddings, &high, &others, out, |s| {
+        kept[s as usize]
+    });
     // The low ones without the things.
     let no_things = ThingSet {
         centers: &[],
@@ -965,37 +958,19 @@ fn gate_ground(
         candidates: None,
         ..*step
     };
-    again(
-        &stuff_only,
-        points,
-        embeddings,
-        &low,
-        stuff,
-        out,
-        |s| s,
-        false,
-    );
+    again(&stuff_only, points, embeddings, &low, stuff, out, |s| s);
     // The low unknown ones without U and the things.
-    let ground_only = Step {
+    let no_unknown = Step {
         unknown_score: f32::NEG_INFINITY,
         ..stuff_only
     };
-    again(
-        &ground_only,
-        points,
-        embeddings,
-        &low_u,
-        stuff,
-        out,
-        |s| s,
-        true,
-    );
+    again(&no_unknown, points, embeddings, &low_u, stuff, out, |s| s);
 }
 
 /// Associate the points `which` again with `step` against `stuff` (stuff index s being the
-/// full list's `index(s)`), over their first assignments in `out`; with `keep_unknown`, a point
-/// that goes to U keeps its first assignment.
-#[allow(clippy::too_many_arguments)]
+/// full list's `index(s)`), over their first assignments in `out`. Where the step leaves U
+/// out (a score of −∞), a point that still goes to U (nothing scored it) keeps its first
+/// assignment.
 fn again(
     step: &Step,
     points: &[[f32; 3]],
@@ -1004,8 +979,8 @@ fn again(
     stuff: &[Prototype],
     out: &mut [Association],
     index: impl Fn(u32) -> u32,
-    keep_unknown: bool,
 ) {
+    let keep_unknown = step.unknown_score == f32::NEG_INFINITY;
     if which.is_empty() {
         return;
     }
