@@ -178,13 +178,15 @@ fn oracle(
     // the low ones only joining clusters.
     let grid = GroundGrid::of(roi);
     let mut floor = Floor::default();
-    let region: Vec<[f32; 3]> = cloud
-        .xyz()
-        .zip(&seg.class_ids)
-        .filter(|(_, &c)| c != CLASS_IGNORED)
-        .map(|(p, _)| p)
-        .collect();
-    floor.measure(&grid, &region);
+    if inf.ground_removal.is_some() {
+        let region: Vec<[f32; 3]> = cloud
+            .xyz()
+            .zip(&seg.class_ids)
+            .filter(|(_, &c)| c != CLASS_IGNORED)
+            .map(|(p, _)| p)
+            .collect();
+        floor.measure(&grid, &region);
+    }
     let low = |p: &[f32; 3]| inf.ground_removal.is_some_and(|h| floor.near(&grid, p, h));
     let mut out = vec![0u32; gt.len()];
     let (mut rest, mut rest_low) = (Vec::new(), Vec::new());
