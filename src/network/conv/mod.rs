@@ -1553,6 +1553,13 @@ mod tests {
             (2, 32, 32, 33, 35),
             (1, 5, 13, 1, 1),
             (1, 4, 7, 2, 50),
+            // Several rows of tiles per task, laid end to end: the `default` preset's 64 → 64 at
+            // 40² (2 rows of 20 tiles) and 96 → 96 at 20² (5 rows of 10); 15 tiles a row (the
+            // last vector's padding past the task's columns), a last task with fewer rows.
+            (1, 64, 64, 40, 40),
+            (1, 96, 96, 20, 20),
+            (2, 6, 9, 17, 30),
+            (1, 8, 12, 13, 12),
         ]
         .iter()
         .enumerate()
@@ -1598,6 +1605,18 @@ mod tests {
                 .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
             assert!(err <= 1e-5 * scale, "case {i}: off by {err} of {scale}");
         }
+    }
+
+    #[test]
+    fn winograd_tasks_take_rows_of_tiles_end_to_end_where_it_saves_rounds() {
+        // (images, tile rows, tiles per row, channels, threads) → rows per task.
+        assert_eq!(winograd::rows_per_task(1, 20, 20, 64 + 66, 2), 2);
+        assert_eq!(winograd::rows_per_task(1, 10, 10, 96 + 96, 2), 5);
+        // Rows of whole vectors: one row a task already wastes nothing.
+        assert_eq!(winograd::rows_per_task(1, 40, 40, 32 + 36, 2), 1);
+        assert_eq!(winograd::rows_per_task(1, 128, 128, 128 + 132, 2), 1);
+        // A task's buffers stay within L2: 2 048 channels allow one row only.
+        assert_eq!(winograd::rows_per_task(1, 10, 10, 2048, 2), 1);
     }
 
     #[test]

@@ -5,9 +5,9 @@
 //! input patch under it and `g` the 3 × 3 kernel: 16 products per input channel instead of 36.
 //! Summed over input channels, the 16 products become 16 independent matrix products
 //! `M_ξ = U_ξ · V_ξ` (cout × cin by cin × tiles), which run on the same 6 × 16 AVX2 register
-//! tile as the direct kernel. One task transforms one row of tiles of one image, multiplies and
-//! transforms back, so its buffers stay in L2; bias, residual add and ReLU are fused into the
-//! output transform.
+//! tile as the direct kernel. One task transforms a few rows of tiles of one image, laid end to
+//! end, multiplies and transforms back, so its buffers stay in L2; bias, residual add and ReLU
+//! are fused into the output transform.
 //!
 //! The input is laid out by the stride-2 preparation of the direct kernel (zero-padded rows,
 //! even and odd columns apart): the four columns of tile `tx` are then `E[tx], O[tx], E[tx+1],
@@ -85,6 +85,32 @@ thread_local! {
     static TILES: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
+/// Bytes of one task's transformed input and products (16 × (cin + cout) × its columns) up to
+/// which it may take more than one row of tiles. Twice L2 (512 KiB here): 96 → 96 at 20² ran
+/// 0.27 ms with five rows a task (688 KiB), 0.29 with three (384 KiB) and 0.32 with one.
+const TASK_BYTES: usize = 1024 * 1024;
+
+/// Rows of tiles per task, for `images` images of `th` rows of `tw` tiles each, on `threads`
+/// threads: the count that finishes soonest when each round of tasks costs its product
+/// columns (`R·tw`, padded to whole vectors). One row of 20 tiles took 24 columns, a sixth of
+/// them padding, and a map of 10 rows of 10 tiles ran in five rounds of 16 columns each on two
+/// threads; rows end to end waste only the last vector's padding, and fewer, larger tasks
+/// share out evenly (two rounds of 56 columns on that map).
+pub(super) fn rows_per_task(
+    images: usize,
+    th: usize,
+    tw: usize,
+    channels: usize,
+    threads: usize,
+) -> usize {
+    let columns = |r: usize| (r * tw).div_ceil(LANES) * LANES;
+    let cost = |r: usize| (images * th.div_ceil(r)).div_ceil(threads) * columns(r);
+    (1..=th)
+        .filter(|&r| r == 1 || 16 * channels * columns(r) * 4 <= TASK_BYTES)
+        .min_by_key(|&r| (cost(r), r))
+        .unwrap_or(1)
+}
+
 /// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
 pub(super) fn forward(
     packed: &PackedConv,
@@ -132,15 +158,23 @@ pub(super) fn forward(
     let blocks = cout.div_ceil(NJ);
     let coutp = blocks * NJ;
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
-    (0..n * th).into_par_iter().for_each(|unit| {
-        let (img, ty) = (unit / th, unit % th);
+    // A task's rows of tiles lie end to end in its buffers: row r's tiles at columns r·tw ..,
+    // each row transformed in whole vectors, whose padding the next row overwrites. `stride`
+    // columns hold the last row's padding too.
+    let rows = rows_per_task(n, th, tw, cin + coutp, rayon::current_num_threads());
+    let stride = ((rows - 1) * tw + tp).div_ceil(LANES) * LANES;
+    let tasks = th.div_ceil(rows);
+    (0..n * tasks).into_par_iter().for_each(|unit| {
+        let (img, ty0) = (unit / tasks, unit % tasks * rows);
+        let mine = rows.min(th - ty0);
+        let columns = (mine * tw).div_ceil(LANES) * LANES;
         TILES.with(|t| {
             let (v, m) = &mut *t.borrow_mut();
-            v.resize(16 * cin * tp, 0.0);
-            m.resize(16 * coutp * tp, 0.0);
+            v.resize(16 * cin * stride, 0.0);
+            m.resize(16 * coutp * stride, 0.0);
             let e = Epilogue {
                 // SAFETY: image img's output (and residual) planes; this task writes only rows
-                // 2·ty and 2·ty + 1 of them.
+                // 2·ty0 .. 2·(ty0 + mine) of them.
                 out: unsafe { dst.get().add(img * cout * h * w) },
                 residual: if res == 0 {
                     std::ptr::null()
@@ -153,38 +187,56 @@ pub(super) fn forward(
                 pixels: w,
                 relu,
             };
-            // SAFETY: the prepared image has rows 2·ty .. 2·ty + 3 and wq = tp + 1 columns per
-            // phase; v and m hold 16 × cin × tp and 16 × coutp × tp floats; wino.u holds
-            // 16 × blocks × cin × 6.
+            // SAFETY: the prepared image has rows 2·ty .. 2·ty + 3 of every tile row ty < th,
+            // with wq = tp + 1 columns per phase; row r's transform writes columns
+            // r·tw .. r·tw + tp ≤ stride of v, and its output transform reads as many of m;
+            // v and m hold 16 × cin × stride and 16 × coutp × stride floats (columns ≤ stride);
+            // wino.u holds 16 × blocks × cin × 6.
             unsafe {
-                let base = src.as_ptr().add(img * prep.image + 2 * ty * wq);
-                input_transform(base, prep, cin, tp, v.as_mut_ptr());
+                // In order: each row overwrites the padding of the one before.
+                for r in 0..mine {
+                    let base = src.as_ptr().add(img * prep.image + 2 * (ty0 + r) * wq);
+                    input_transform(base, prep, cin, tp, stride, v.as_mut_ptr().add(r * tw));
+                }
                 for xi in 0..16 {
                     products(
                         wino.u.as_ptr().add(xi * blocks * cin * NJ),
-                        v.as_ptr().add(xi * cin * tp),
+                        v.as_ptr().add(xi * cin * stride),
                         cin,
                         blocks,
-                        tp,
-                        m.as_mut_ptr().add(xi * coutp * tp),
+                        columns,
+                        stride,
+                        m.as_mut_ptr().add(xi * coutp * stride),
                     );
                 }
-                output_transform(m.as_ptr(), coutp * tp, tp, tw, ty, h, e);
+                for r in 0..mine {
+                    let m = m.as_ptr().add(r * tw);
+                    output_transform(m, coutp * stride, stride, tw, ty0 + r, h, e);
+                }
             }
         });
     });
 }
 
-/// `V[ξ][ci][tx] = (Bᵀ d B)_ξ` for the tiles of one tile row, eight at a time, with
-/// Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]].
+/// `V[ξ][ci][tx] = (Bᵀ d B)_ξ` for the tiles of one tile row, eight at a time (tp of them,
+/// the last vector's past the row's end), with
+/// Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]; `V[ξ][ci]` is a row of
+/// `stride` floats.
 ///
 /// # Safety
 /// `base` addresses the first of four prepared rows of channel 0 (as `prep`); `v` holds
-/// 16 × cin × tp floats.
+/// (16 × cin − 1) × stride + tp floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)] // j indexes the four rows' columns together
-unsafe fn input_transform(base: *const f32, prep: Prep, cin: usize, tp: usize, v: *mut f32) {
+unsafe fn input_transform(
+    base: *const f32,
+    prep: Prep,
+    cin: usize,
+    tp: usize,
+    stride: usize,
+    v: *mut f32,
+) {
     use std::arch::x86_64::*;
     for ci in 0..cin {
         let even = base.add(ci * 2 * prep.plane);
@@ -213,17 +265,19 @@ unsafe fn input_transform(base: *const f32, prep: Prep, cin: usize, tp: usize, v
                     _mm256_sub_ps(a[1][j], a[3][j]),
                 ];
                 for (i, c) in col.into_iter().enumerate() {
-                    _mm256_storeu_ps(v.add(((i * 4 + j) * cin + ci) * tp + tv), c);
+                    _mm256_storeu_ps(v.add(((i * 4 + j) * cin + ci) * stride + tv), c);
                 }
             }
         }
     }
 }
 
-/// `M_ξ = U_ξ · V_ξ`: (blocks·6 × cin) by (cin × tp), on 6 × 16 register tiles.
+/// `M_ξ = U_ξ · V_ξ`: (blocks·6 × cin) by (cin × columns), on 6 × 16 register tiles; rows of
+/// V and M are `stride` floats apart.
 ///
 /// # Safety
-/// `u` holds blocks × cin × 6 floats, `v` cin × tp, `m` blocks·6 × tp; tp is a multiple of 8.
+/// `u` holds blocks × cin × 6 floats, `v` cin × stride, `m` blocks·6 × stride; columns is a
+/// multiple of 8, at most stride.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn products(
@@ -231,20 +285,21 @@ unsafe fn products(
     v: *const f32,
     cin: usize,
     blocks: usize,
-    tp: usize,
+    columns: usize,
+    stride: usize,
     m: *mut f32,
 ) {
     let mut t0 = 0;
-    while t0 < tp {
+    while t0 < columns {
         type Tile = unsafe fn(*const f32, *const f32, usize, usize, *mut f32);
-        let (tile, width): (Tile, usize) = if tp - t0 >= 2 * LANES {
+        let (tile, width): (Tile, usize) = if columns - t0 >= 2 * LANES {
             (product_tile::<2>, 2 * LANES)
         } else {
             (product_tile::<1>, LANES)
         };
         for cb in 0..blocks {
-            let (wu, out) = (u.add(cb * cin * NJ), m.add(cb * NJ * tp + t0));
-            tile(wu, v.add(t0), cin, tp, out);
+            let (wu, out) = (u.add(cb * cin * NJ), m.add(cb * NJ * stride + t0));
+            tile(wu, v.add(t0), cin, stride, out);
         }
         t0 += width;
     }
@@ -290,7 +345,8 @@ unsafe fn product_tile<const V: usize>(
 /// ReLU; writes output rows 2·ty and 2·ty + 1 (the second only if it exists) of every channel.
 ///
 /// # Safety
-/// `m` holds 16 blocks of `xi_stride` floats, each (coutp × tp); the epilogue addresses one
+/// `m` holds 16 blocks of `xi_stride` floats, each (coutp × tp), tp ≥ tw rounded up to whole
+/// vectors (the row's tiles start at `m`, those of later rows may follow); the epilogue addresses one
 /// image's output (and residual) planes of `e.stride` = h·w floats each, `e.pixels` = w wide.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
@@ -348,12 +404,20 @@ unsafe fn output_transform(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn input_transform(_: *const f32, _: Prep, _: usize, _: usize, _: *mut f32) {
+unsafe fn input_transform(_: *const f32, _: Prep, _: usize, _: usize, _: usize, _: *mut f32) {
     unreachable!("covers() is false off x86_64")
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn products(_: *const f32, _: *const f32, _: usize, _: usize, _: usize, _: *mut f32) {
+unsafe fn products(
+    _: *const f32,
+    _: *const f32,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: *mut f32,
+) {
     unreachable!("covers() is false off x86_64")
 }
 
