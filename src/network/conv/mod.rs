@@ -27,6 +27,11 @@ use rayon::prelude::*;
 mod winograd;
 
 const LANES: usize = 8;
+
+/// `n` rounded up to whole vectors of LANES floats.
+fn whole_vectors(n: usize) -> usize {
+    n.div_ceil(LANES) * LANES
+}
 /// Output channels per register tile.
 const NJ: usize = 6;
 /// Output channels of the narrow tile, for the channels that do not fill blocks of 6.
@@ -228,7 +233,7 @@ fn plane_len(floats: usize) -> usize {
 impl Prep {
     fn new(shape: &ConvShape, h: usize, w: usize, ho: usize, wo: usize) -> Self {
         let (k, s) = (shape.kernel, shape.stride);
-        let wr = wo.div_ceil(LANES) * LANES;
+        let wr = whole_vectors(wo);
         let (wq, rows, phases, row_step) = if k == 1 {
             (wr, ho, 1, 1)
         } else {

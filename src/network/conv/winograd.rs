@@ -21,7 +21,10 @@ use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
 use super::finish8;
-use super::{plane_len, prepare, Call, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES, NJ};
+use super::{
+    plane_len, prepare, whole_vectors, Call, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES,
+    NJ,
+};
 
 /// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][cout / 6][cin][6]` (zero-padded
 /// output channels), the layout of the register tile's broadcasts.
@@ -103,7 +106,7 @@ pub(super) fn rows_per_task(
     channels: usize,
     threads: usize,
 ) -> usize {
-    let columns = |r: usize| (r * tw).div_ceil(LANES) * LANES;
+    let columns = |r: usize| whole_vectors(r * tw);
     let cost = |r: usize| (images * th.div_ceil(r)).div_ceil(threads) * columns(r);
     (1..=th)
         .filter(|&r| r == 1 || 16 * channels * columns(r) * 4 <= TASK_BYTES)
@@ -131,7 +134,7 @@ pub(super) fn forward(
     let (cin, cout) = (shape.cin, shape.cout);
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     // Tiles per row, padded to whole vectors; the prepared phases carry one more column.
-    let tp = tw.div_ceil(LANES) * LANES;
+    let tp = whole_vectors(tw);
     let wq = tp + 1;
     let rows = 2 * th + 2;
     let plane = plane_len(rows * wq);
@@ -162,12 +165,12 @@ pub(super) fn forward(
     // each row transformed in whole vectors, whose padding the next row overwrites. `stride`
     // columns hold the last row's padding too.
     let rows = rows_per_task(n, th, tw, cin + coutp, rayon::current_num_threads());
-    let stride = ((rows - 1) * tw + tp).div_ceil(LANES) * LANES;
+    let stride = whole_vectors((rows - 1) * tw + tp);
     let tasks = th.div_ceil(rows);
     (0..n * tasks).into_par_iter().for_each(|unit| {
         let (img, ty0) = (unit / tasks, unit % tasks * rows);
         let mine = rows.min(th - ty0);
-        let columns = (mine * tw).div_ceil(LANES) * LANES;
+        let columns = whole_vectors(mine * tw);
         TILES.with(|t| {
             let (v, m) = &mut *t.borrow_mut();
             v.resize(16 * cin * stride, 0.0);
@@ -346,8 +349,9 @@ unsafe fn product_tile<const V: usize>(
 ///
 /// # Safety
 /// `m` holds 16 blocks of `xi_stride` floats, each (coutp × tp), tp ≥ tw rounded up to whole
-/// vectors (the row's tiles start at `m`, those of later rows may follow); the epilogue addresses one
-/// image's output (and residual) planes of `e.stride` = h·w floats each, `e.pixels` = w wide.
+/// vectors (the row's tiles start at `m`, those of later rows may follow); the epilogue
+/// addresses one image's output (and residual) planes of `e.stride` = h·w floats each,
+/// `e.pixels` = w wide.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)]
