@@ -5,9 +5,9 @@
 //! input patch under it and `g` the 3 × 3 kernel: 16 products per input channel instead of 36.
 //! Summed over input channels, the 16 products become 16 independent matrix products
 //! `M_ξ = U_ξ · V_ξ` (cout × cin by cin × tiles), which run on the same 6 × 16 AVX2 register
-//! tile as the direct kernel. One task transforms a few rows of tiles of one image, laid end to
-//! end, multiplies and transforms back, so its buffers stay in L2; bias, residual add and ReLU
-//! are fused into the output transform.
+//! tile as the direct kernel. One task transforms a row of tiles of one image (or a few, laid end
+//! to end, on small maps), multiplies and transforms back, so that its buffers stay within reach
+//! of L2; bias, residual add and ReLU are fused into the output transform.
 //!
 //! The input is laid out by the stride-2 preparation of the direct kernel (zero-padded rows,
 //! even and odd columns apart): the four columns of tile `tx` are then `E[tx], O[tx], E[tx+1],
@@ -164,12 +164,12 @@ pub(super) fn forward(
     // A task's rows of tiles lie end to end in its buffers: row r's tiles at columns r·tw ..,
     // each row transformed in whole vectors, whose padding the next row overwrites. `stride`
     // columns hold the last row's padding too.
-    let rows = rows_per_task(n, th, tw, cin + coutp, rayon::current_num_threads());
-    let stride = whole_vectors((rows - 1) * tw + tp);
-    let tasks = th.div_ceil(rows);
+    let task_rows = rows_per_task(n, th, tw, cin + coutp, rayon::current_num_threads());
+    let stride = whole_vectors((task_rows - 1) * tw + tp);
+    let tasks = th.div_ceil(task_rows);
     (0..n * tasks).into_par_iter().for_each(|unit| {
-        let (img, ty0) = (unit / tasks, unit % tasks * rows);
-        let mine = rows.min(th - ty0);
+        let (img, ty0) = (unit / tasks, unit % tasks * task_rows);
+        let mine = task_rows.min(th - ty0);
         let columns = whole_vectors(mine * tw);
         TILES.with(|t| {
             let (v, m) = &mut *t.borrow_mut();
