@@ -1620,7 +1620,7 @@ mod tests {
         // Rows of whole vectors: one row a task already wastes nothing.
         assert_eq!(winograd::rows_per_task(1, 40, 40, 32 + 36, 2), 1);
         assert_eq!(winograd::rows_per_task(1, 128, 128, 128 + 132, 2), 1);
-        // A task's buffers stay within L2: 2 048 channels allow one row only.
+        // A task's buffers stay within TASK_BYTES (1 MiB): 2 048 channels allow one row only.
         assert_eq!(winograd::rows_per_task(1, 10, 10, 2048, 2), 1);
     }
 

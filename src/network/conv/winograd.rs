@@ -88,8 +88,8 @@ thread_local! {
     static TILES: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// Bytes of one task's transformed input and products (16 × (cin + cout) × its columns) up to
-/// which it may take more than one row of tiles. Twice L2 (512 KiB here): 96 → 96 at 20² ran
+/// Bytes of one task's transformed input and products (16 × (cin + cout) × its [`stride`]) up
+/// to which it may take more than one row of tiles. Twice L2 (512 KiB here): 96 → 96 at 20² ran
 /// 0.27 ms with five rows a task (688 KiB), 0.29 with three (384 KiB) and 0.32 with one.
 const TASK_BYTES: usize = 1024 * 1024;
 
@@ -109,9 +109,15 @@ pub(super) fn rows_per_task(
     let columns = |r: usize| whole_vectors(r * tw);
     let cost = |r: usize| (images * th.div_ceil(r)).div_ceil(threads) * columns(r);
     (1..=th)
-        .filter(|&r| r == 1 || 16 * channels * columns(r) * 4 <= TASK_BYTES)
+        .filter(|&r| r == 1 || 16 * channels * stride(r, tw) * 4 <= TASK_BYTES)
         .min_by_key(|&r| (cost(r), r))
         .unwrap_or(1)
+}
+
+/// Floats per row of a task's buffers for `rows` rows of `tw` tiles laid end to end: the last
+/// row starts at (rows − 1)·tw and is transformed in whole vectors.
+fn stride(rows: usize, tw: usize) -> usize {
+    whole_vectors((rows - 1) * tw + whole_vectors(tw))
 }
 
 /// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
@@ -165,7 +171,7 @@ pub(super) fn forward(
     // each row transformed in whole vectors, whose padding the next row overwrites. `stride`
     // columns hold the last row's padding too.
     let task_rows = rows_per_task(n, th, tw, cin + coutp, rayon::current_num_threads());
-    let stride = whole_vectors((task_rows - 1) * tw + tp);
+    let stride = stride(task_rows, tw);
     let tasks = th.div_ceil(task_rows);
     (0..n * tasks).into_par_iter().for_each(|unit| {
         let (img, ty0) = (unit / tasks, unit % tasks * task_rows);
