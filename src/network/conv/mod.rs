@@ -11,6 +11,10 @@
 //! still in registers' reach. A 1×1 layer is one long row per image where its planes allow
 //! (stride 1 read in place; stride 2 with short output rows first sampled into such planes).
 //!
+//! Two kernels take over where they are faster (with AVX2): [`winograd`] runs the 3×3 stride-1
+//! layers, and [`channels`], whose vectors run over output channels, the 3×3 stride-2 layers
+//! whose output rows are not whole register tiles.
+//!
 //! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
 //! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
 //!
@@ -24,6 +28,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+mod channels;
 mod winograd;
 
 const LANES: usize = 8;
@@ -89,6 +94,8 @@ pub struct PackedConv {
     bias: Vec<f32>,
     /// The Winograd transform of the weights, for the shapes [`winograd`] runs.
     winograd: Option<winograd::WinogradWeights>,
+    /// The weights in groups of output channels, for the shapes [`channels`] runs.
+    channels: Option<channels::ChannelWeights>,
 }
 
 impl PackedConv {
@@ -124,6 +131,8 @@ impl PackedConv {
             bias,
             winograd: winograd::covers(&shape)
                 .then(|| winograd::WinogradWeights::new(&shape, weight)),
+            channels: channels::covers(&shape)
+                .then(|| channels::ChannelWeights::new(&shape, weight)),
         }
     }
 
@@ -599,6 +608,12 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
             let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
             winograd::forward(packed, wino, call, out, &mut buf);
             SCRATCH.with(|s| *s.borrow_mut() = buf);
+        }
+        None if packed.channels.is_some()
+            && channels::runs(&packed.shape, call.n, call.h, call.w) =>
+        {
+            let weights = packed.channels.as_ref().expect("checked");
+            channels::forward(&packed.shape, weights, &packed.bias, call, out);
         }
         None if sampled_hw(&packed.shape, call.h, call.w).is_some() => {
             let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
@@ -1610,6 +1625,78 @@ mod tests {
                 .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
             assert!(err <= 1e-5 * scale, "case {i}: off by {err} of {scale}");
         }
+    }
+
+    #[test]
+    fn the_channel_kernel_matches_the_direct_kernel() {
+        // 3×3 stride-2 layers whose output rows are not whole tiles: the `default` preset's
+        // 64 → 96 at 40² and 32 → 64 at 80²; a partial group of channels, several images, odd
+        // sizes; one output row; bands of a few rows (200 channels of 40 padded columns);
+        // padding 0 and 2.
+        for (i, &(n, cin, cout, h, w, pad)) in [
+            (1, 64, 96, 40, 40, 1),
+            (1, 32, 64, 80, 80, 1),
+            (2, 5, 20, 9, 13, 1),
+            (1, 3, 7, 2, 3, 1),
+            (1, 16, 33, 41, 23, 1),
+            (2, 40, 16, 30, 10, 1),
+            (1, 200, 24, 20, 38, 1),
+            (1, 4, 16, 11, 11, 0),
+            (1, 4, 17, 11, 11, 2),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let shape = ConvShape {
+                cin,
+                cout,
+                kernel: 3,
+                stride: 2,
+                pad,
+            };
+            if !channels::covers(&shape) {
+                return; // no AVX2 here: the direct kernel runs these shapes anyway
+            }
+            assert!(channels::runs(&shape, n, h, w), "case {i}");
+            let (ho, wo) = shape.out_hw(h, w).unwrap();
+            let x = rand(&[n, cin, h, w], 900 + i as u64);
+            let wt = rand(&[cout, cin, 3, 3], 1000 + i as u64);
+            let b = rand(&[cout], 1100 + i as u64);
+            let res = rand(&[n, cout, ho, wo], 1200 + i as u64);
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let packed = PackedConv::new(shape, &flat(&wt), Some(&flat(&b)));
+            let (xs, r) = (flat(&x), flat(&res));
+            let mut got = vec![f32::NAN; n * cout * ho * wo];
+            forward(&packed, &xs, n, h, w, Some(&r), true, &mut got).unwrap();
+            let mut want = vec![f32::NAN; got.len()];
+            let call = Call {
+                x: &xs,
+                n,
+                h,
+                w,
+                residual: Some(&r),
+                relu: true,
+            };
+            direct(&packed, packed.shape, call, SyncPtr(want.as_mut_ptr()));
+            // Both kernels write every output element, summing in the same order.
+            assert!(got.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(err <= 1e-6 * scale, "case {i}: off by {err} of {scale}");
+        }
+        // Rows of whole tiles stay on the direct kernel, and so do rows too long for a band.
+        let shape = |cin| ConvShape {
+            cin,
+            cout: 32,
+            kernel: 3,
+            stride: 2,
+            pad: 1,
+        };
+        assert!(!channels::runs(&shape(24), 1, 160, 160));
+        assert!(!channels::runs(&shape(600), 1, 100, 100));
     }
 
     #[test]

@@ -38,7 +38,7 @@ pub(super) fn covers(shape: &ConvShape) -> bool {
     shape.kernel == 3 && shape.stride == 1 && shape.pad == 1 && avx2()
 }
 
-fn avx2() -> bool {
+pub(super) fn avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
