@@ -6,8 +6,11 @@
 * scikit-learn and Open3D: DBSCAN of the same 100k points with the same eps and min_points,
   labels compared with OSIS's.
 
-OSIS's own numbers come from `osis bench` (run by this script). Prints one table of ratios and
-one JSON line. Run through `benches/peers/run.sh`, which installs the peers from PyPI.
+OSIS's own numbers come from `osis bench` (run by this script). Both sides are timed in turn
+`--rounds` times (OSIS, then the peer, then OSIS again, ...), and each side's best median over
+the rounds counts: this machine changes speed from minute to minute, and one slow phase on one
+side moved a ratio by a quarter. Prints one table of ratios and one JSON line. Run through
+`benches/peers/run.sh`, which installs the peers from PyPI.
 """
 
 import argparse
@@ -205,15 +208,18 @@ def median_ms(f, iterations):
     return float(np.median(times))
 
 
-def network(label, weights, bench_args, iterations, threads, work):
+def network(label, weights, bench_args, iterations, threads, rounds, work):
     """ORT vs OSIS on the whole network; returns a result row."""
     tensors, meta = read_safetensors(weights)
     cfg = json.loads(meta["osis.config"])
     model, shape = Graph(tensors).build(cfg)
     dump = work / f"dump-{label}"
-    ours = json_lines(
-        run([OSIS, "bench", *bench_args, "--iterations", iterations, "--threads", threads, "--dump", dump])
-    )[0]
+
+    def ours(*extra):
+        cmd = [OSIS, "bench", *bench_args, "--iterations", iterations, "--threads", threads, *extra]
+        return json_lines(run(cmd))[0]["network_ms"]
+
+    ours_ms = [ours("--dump", dump)]
     x = np.fromfile(dump / "input.f32", dtype="<f4").reshape(shape)
     sess = session(model.SerializeToString(), threads)
     got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"input": x})))
@@ -224,26 +230,34 @@ def network(label, weights, bench_args, iterations, threads, work):
             raise SystemExit(f"{label}: output {name} has {value.size} values in ONNX, {want.size} in OSIS")
         err = float(np.max(np.abs(value.ravel() - want)) / max(np.max(np.abs(want)), 1e-12))
         worst = max(worst, err)
-    peer_ms = ort_ms(sess, {"input": x}, {n: v.shape for n, v in got.items()}, iterations)
+    outputs = {n: v.shape for n, v in got.items()}
+    peer_ms = [ort_ms(sess, {"input": x}, outputs, iterations)]
+    for _ in range(rounds - 1):
+        ours_ms.append(ours())
+        peer_ms.append(ort_ms(sess, {"input": x}, outputs, iterations))
     return {
         "check": f"network {label}",
-        "ours_ms": ours["network_ms"],
+        "ours_ms": min(ours_ms),
         "peer": "onnxruntime",
-        "peer_ms": peer_ms,
-        "ratio": ours["network_ms"] / peer_ms,
+        "peer_ms": min(peer_ms),
+        "ratio": min(ours_ms) / min(peer_ms),
         "target": "ratio <= 1",
         "max_rel_diff": worst,
     }
 
 
-def convs(preset, iterations, threads):
+def convs(preset, iterations, threads, rounds):
     """Every conv shape of a preset: OSIS (from `osis bench --convs`) against one ORT Conv+Relu."""
     from onnx import TensorProto, helper, numpy_helper
 
-    rows = []
-    out = run([OSIS, "bench", "--preset", preset, "--convs", "--iterations", iterations, "--threads", threads])
+    def ours():
+        cmd = [OSIS, "bench", "--preset", preset, "--convs", "--iterations", iterations, "--threads", threads]
+        return json_lines(run(cmd))
+
+    lines = ours()
     rng = np.random.default_rng(0)
-    for line in json_lines(out):
+    peers = []
+    for line in lines:
         c = line["conv"]
         k, cin, cout = c["kernel"], c["cin"], c["cout"]
         w = rng.uniform(-1, 1, (cout, cin, k, k)).astype(np.float32)
@@ -260,17 +274,33 @@ def convs(preset, iterations, threads):
             [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)],
             [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")],
         )
-        sess = session(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString(), threads)
+        model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
         p, s = c["pad"], c["stride"]
         out_shape = (1, cout, (c["h"] + 2 * p - k) // s + 1, (c["w"] + 2 * p - k) // s + 1)
-        peer_ms = ort_ms(sess, {"x": x}, {"out": out_shape}, iterations)
+        peers.append((model, x, out_shape))
+
+    def peer(model, x, out_shape):
+        # One session alive at a time, as with one network: a session's idle pool spins on
+        # after a call and slowed the next session's layers (0.27 -> 0.41 ms on one of them).
+        return ort_ms(session(model, threads), {"x": x}, {"out": out_shape}, iterations)
+
+    ours_ms = [[line["ours_ms"]] for line in lines]
+    peer_ms = [[peer(*p)] for p in peers]
+    for _ in range(rounds - 1):
+        for mine, line in zip(ours_ms, ours()):
+            mine.append(line["ours_ms"])
+        for theirs, p in zip(peer_ms, peers):
+            theirs.append(peer(*p))
+    rows = []
+    for line, mine, theirs in zip(lines, ours_ms, peer_ms):
+        c = line["conv"]
         rows.append(
             {
-                "check": f"conv {preset} {cin}->{cout} {k}x{k} s{c['stride']} @{c['h']}x{c['w']}",
-                "ours_ms": line["ours_ms"],
+                "check": f"conv {preset} {c['cin']}->{c['cout']} {c['kernel']}x{c['kernel']} s{c['stride']} @{c['h']}x{c['w']}",
+                "ours_ms": min(mine),
                 "peer": "onnxruntime",
-                "peer_ms": peer_ms,
-                "ratio": line["ours_ms"] / peer_ms,
+                "peer_ms": min(theirs),
+                "ratio": min(mine) / min(theirs),
                 "target": "ratio <= 1",
             }
         )
@@ -301,20 +331,22 @@ def same_partition(a, b):
     return len(a) - agree
 
 
-def dbscan(work, n, eps, min_points, iterations, threads):
+def dbscan(work, n, eps, min_points, iterations, threads, rounds):
     sys.path.insert(0, str(ROOT / "bindings" / "python"))
     import osis
     import open3d as o3d
     from sklearn.cluster import DBSCAN
 
     pts = sim_points(work, n)
-    ours_ms = median_ms(lambda: osis.dbscan(pts, eps, min_points), iterations)
     ours = osis.dbscan(pts, eps, min_points)
     sk = DBSCAN(eps=eps, min_samples=min_points, n_jobs=threads)
-    sk_ms = median_ms(lambda: sk.fit(pts), max(1, iterations // 3))
     sk_labels = sk.fit(pts).labels_
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
-    o3_ms = median_ms(lambda: pcd.cluster_dbscan(eps, min_points), max(1, iterations // 3))
+    ours_ms, sk_ms, o3_ms = float("inf"), float("inf"), float("inf")
+    for _ in range(rounds):
+        ours_ms = min(ours_ms, median_ms(lambda: osis.dbscan(pts, eps, min_points), iterations))
+        sk_ms = min(sk_ms, median_ms(lambda: sk.fit(pts), max(1, iterations // 3)))
+        o3_ms = min(o3_ms, median_ms(lambda: pcd.cluster_dbscan(eps, min_points), max(1, iterations // 3)))
     o3_labels = np.asarray(pcd.cluster_dbscan(eps, min_points))
     clusters = int(ours.max()) + 1
     return [
@@ -343,26 +375,29 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--rounds", type=int, default=3, help="times each side is timed, in turn; the best median counts")
     p.add_argument("--weights", default=str(ROOT / "models" / "osis-default.safetensors"))
     p.add_argument("--skip-paper", action="store_true", help="leave out the paper preset (minutes)")
     p.add_argument("--only", choices=["network", "convs", "dbscan"], action="append")
     args = p.parse_args()
+    if args.rounds < 1:
+        p.error("--rounds must be at least 1")
     only = set(args.only or ["network", "convs", "dbscan"])
     rows = []
     with tempfile.TemporaryDirectory(prefix="osis-peers-") as tmp:
         work = Path(tmp)
         if "network" in only:
-            rows.append(network("default", args.weights, ["--weights", args.weights], args.iterations, args.threads, work))
+            rows.append(network("default", args.weights, ["--weights", args.weights], args.iterations, args.threads, args.rounds, work))
             if not args.skip_paper:
                 paper = work / "paper.safetensors"
                 run([OSIS, "init", "--preset", "paper", "--seed", 0, "--out", paper])
-                rows.append(network("paper", paper, ["--weights", paper], 3, args.threads, work))
+                rows.append(network("paper", paper, ["--weights", paper], 3, args.threads, args.rounds, work))
         if "convs" in only:
-            rows += convs("default", args.iterations, args.threads)
+            rows += convs("default", args.iterations, args.threads, args.rounds)
             if not args.skip_paper:
-                rows += convs("paper", 2, args.threads)
+                rows += convs("paper", 2, args.threads, args.rounds)
         if "dbscan" in only:
-            rows += dbscan(work, 100_000, 0.5, 5, args.iterations, args.threads)
+            rows += dbscan(work, 100_000, 0.5, 5, args.iterations, args.threads, args.rounds)
     w = max(len(r["check"]) for r in rows)
     print(f"{'check':<{w}}  {'ours ms':>10}  {'peer':<12} {'peer ms':>10}  {'ours/peer':>9}  {'target':<14} notes")
     for r in rows:
@@ -375,7 +410,7 @@ def main():
             f"{r['check']:<{w}}  {r['ours_ms']:>10.2f}  {r['peer']:<12} {r['peer_ms']:>10.2f}  "
             f"{r['ratio']:>9.3f}  {r['target']:<14} {notes}"
         )
-    print(f"({args.threads} threads for OSIS and every peer; median milliseconds)")
+    print(f"({args.threads} threads for OSIS and every peer; the best of {args.rounds} rounds' median milliseconds)")
     print(json.dumps({"threads": args.threads, "rows": rows}))
     bad = [r["check"] for r in rows if r.get("max_rel_diff", 0) > 1e-3]
     bad += [r["check"] for r in rows if r.get("labels_identical") is False]
