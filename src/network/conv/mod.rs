@@ -283,16 +283,32 @@ fn prepare_rows(
     d: &mut [f32],
 ) {
     let (s, p) = (shape.stride, shape.pad);
-    d.fill(0.0);
+    // A 1×1 row is written whole below (its pixels, then zeros to whole vectors); a 3×3 one
+    // only between its padding. Zeroing the 1×1 bands first, and copying a stride-1 row through
+    // a strided iterator, had taken `paper`'s 128 → 21 at 256² to 1.35× its time.
+    if shape.kernel != 1 {
+        d.fill(0.0);
+    }
     for (r, row_index) in rows.enumerate() {
         let at = r * prep.wq;
         if shape.kernel == 1 {
+            let out = &mut d[at..at + prep.wq];
             let Some(row) = src.get(row_index * s * w..row_index * s * w + w) else {
+                out.fill(0.0);
                 continue;
             };
-            for (o, v) in d[at..at + prep.wq].iter_mut().zip(row.iter().step_by(s)) {
-                *o = *v;
-            }
+            let filled = if s == 1 {
+                out[..w].copy_from_slice(row);
+                w
+            } else {
+                let mut n = 0;
+                for (o, v) in out.iter_mut().zip(row.iter().step_by(s)) {
+                    *o = *v;
+                    n += 1;
+                }
+                n
+            };
+            out[filled..].fill(0.0);
             continue;
         }
         let Some(iy) = row_index.checked_sub(p).filter(|&iy| iy < h) else {
