@@ -644,6 +644,9 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
 /// [`sampled_1x1`].
 const SAMPLED_FLOATS: usize = 256 * 1024;
 
+/// Floats of sampled input (256 KiB) up to which [`sampled_1x1`] samples on one thread.
+const SERIAL_SAMPLE_FLOATS: usize = 64 * 1024;
+
 /// The output size of a call that [`sampled_1x1`] runs: a 1×1 stride-2 layer whose output rows
 /// are not a whole number of NV-vector tiles (20 and 40 pixels in the `default` preset: the row
 /// tiles used 83 % of a row's lanes, or ended on a one-vector tile) and whose sampled input is
@@ -666,16 +669,25 @@ fn sampled_1x1(packed: &PackedConv, call: Call, dst: SyncPtr, buf: &mut Vec<f32>
     let (ho, wo) = sampled_hw(&packed.shape, h, w).expect("the caller checked");
     let pixels = ho * wo;
     buf.resize(call.n * packed.shape.cin * pixels, 0.0);
-    buf.par_chunks_mut(pixels)
-        .zip(call.x.par_chunks(h * w))
-        .for_each(|(d, src)| {
-            for (y, out) in d.chunks_exact_mut(wo).enumerate() {
-                let row = &src[2 * y * w..][..w];
-                for (o, v) in out.iter_mut().zip(row.iter().step_by(2)) {
-                    *o = *v;
-                }
+    let sample = |(d, src): (&mut [f32], &[f32])| {
+        for (y, out) in d.chunks_exact_mut(wo).enumerate() {
+            let row = &src[2 * y * w..][..w];
+            for (o, v) in out.iter_mut().zip(row.iter().step_by(2)) {
+                *o = *v;
             }
-        });
+        }
+    };
+    // A small sampling runs on the calling thread: 64 → 96 at 40² (25,600 floats) took 0.052
+    // ms in all against 0.058 with the sampling spread over the pool (interleaved calls).
+    if buf.len() <= SERIAL_SAMPLE_FLOATS {
+        buf.chunks_mut(pixels)
+            .zip(call.x.chunks(h * w))
+            .for_each(sample);
+    } else {
+        buf.par_chunks_mut(pixels)
+            .zip(call.x.par_chunks(h * w))
+            .for_each(sample);
+    }
     let shape = ConvShape {
         stride: 1,
         ..packed.shape
@@ -1482,8 +1494,10 @@ mod tests {
         (1, 5, 70, 64, 64, 1, 1),
         (1, 3, 64, 128, 130, 3, 2),
         // 1×1 stride 2 on sampled pixels in one row (outputs not a whole number of tiles
-        // wide): 20 × 20 out with 2 images, and 9 × 6 (above).
+        // wide): 20 × 20 out with 2 images, and 9 × 6 (above), sampled on one thread; 200
+        // channels of 20 × 20, sampled on the pool.
         (2, 16, 10, 40, 40, 1, 2),
+        (1, 200, 12, 40, 40, 1, 2),
     ];
 
     #[test]
