@@ -1592,6 +1592,51 @@ mod tests {
         }
     }
 
+    /// `shape` on `n` random images of h × w with a bias, a residual and the ReLU, through
+    /// [`forward`] and through the direct kernel: both write every output element, and they
+    /// agree within `tol` of the largest output. Returns the packed layer.
+    fn against_direct(
+        shape: ConvShape,
+        n: usize,
+        h: usize,
+        w: usize,
+        seed: u64,
+        tol: f32,
+        case: usize,
+    ) -> PackedConv {
+        let (cin, cout, k) = (shape.cin, shape.cout, shape.kernel);
+        let (ho, wo) = shape.out_hw(h, w).unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let xs = flat(&rand(&[n, cin, h, w], seed));
+        let wt = flat(&rand(&[cout, cin, k, k], seed + 100));
+        let b = flat(&rand(&[cout], seed + 200));
+        let r = flat(&rand(&[n, cout, ho, wo], seed + 300));
+        let packed = PackedConv::new(shape, &wt, Some(&b));
+        let mut got = vec![f32::NAN; n * cout * ho * wo];
+        forward(&packed, &xs, n, h, w, Some(&r), true, &mut got).unwrap();
+        let mut want = vec![f32::NAN; got.len()];
+        let call = Call {
+            x: &xs,
+            n,
+            h,
+            w,
+            residual: Some(&r),
+            relu: true,
+        };
+        direct(&packed, packed.shape, call, SyncPtr(want.as_mut_ptr()));
+        assert!(
+            got.iter().chain(&want).all(|v| v.is_finite()),
+            "case {case}"
+        );
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let err = got
+            .iter()
+            .zip(&want)
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= tol * scale, "case {case}: off by {err} of {scale}");
+        packed
+    }
+
     #[test]
     fn winograd_matches_the_direct_kernel() {
         // Odd and even sizes, widths under, at and over a vector of tiles, cout not a multiple
@@ -1624,36 +1669,8 @@ mod tests {
             if !winograd::covers(&shape) {
                 return; // no AVX2 here: the direct kernel runs these shapes anyway
             }
-            let x = rand(&[n, cin, h, w], 500 + i as u64);
-            let wt = rand(&[cout, cin, 3, 3], 600 + i as u64);
-            let b = rand(&[cout], 700 + i as u64);
-            let res = rand(&[n, cout, h, w], 800 + i as u64);
-            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let packed = PackedConv::new(shape, &flat(&wt), Some(&flat(&b)));
+            let packed = against_direct(shape, n, h, w, 500 + i as u64, 1e-5, i);
             assert!(packed.winograd.is_some());
-            let mut wino = vec![f32::NAN; n * cout * h * w];
-            let r = flat(&res);
-            forward(&packed, &flat(&x), n, h, w, Some(&r), true, &mut wino).unwrap();
-            let mut want = vec![f32::NAN; wino.len()];
-            let out = SyncPtr(want.as_mut_ptr());
-            let xs = flat(&x);
-            let call = Call {
-                x: &xs,
-                n,
-                h,
-                w,
-                residual: Some(&r),
-                relu: true,
-            };
-            direct(&packed, packed.shape, call, out);
-            // Both kernels write every output element.
-            assert!(wino.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
-            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-            let err = wino
-                .iter()
-                .zip(&want)
-                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-            assert!(err <= 1e-5 * scale, "case {i}: off by {err} of {scale}");
         }
     }
 
@@ -1688,34 +1705,8 @@ mod tests {
                 return; // no AVX2 here: the direct kernel runs these shapes anyway
             }
             assert!(channels::runs(&shape, n, h, w), "case {i}");
-            let (ho, wo) = shape.out_hw(h, w).unwrap();
-            let x = rand(&[n, cin, h, w], 900 + i as u64);
-            let wt = rand(&[cout, cin, 3, 3], 1000 + i as u64);
-            let b = rand(&[cout], 1100 + i as u64);
-            let res = rand(&[n, cout, ho, wo], 1200 + i as u64);
-            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let packed = PackedConv::new(shape, &flat(&wt), Some(&flat(&b)));
-            let (xs, r) = (flat(&x), flat(&res));
-            let mut got = vec![f32::NAN; n * cout * ho * wo];
-            forward(&packed, &xs, n, h, w, Some(&r), true, &mut got).unwrap();
-            let mut want = vec![f32::NAN; got.len()];
-            let call = Call {
-                x: &xs,
-                n,
-                h,
-                w,
-                residual: Some(&r),
-                relu: true,
-            };
-            direct(&packed, packed.shape, call, SyncPtr(want.as_mut_ptr()));
-            // Both kernels write every output element, summing in the same order.
-            assert!(got.iter().chain(&want).all(|v| v.is_finite()), "case {i}");
-            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-            let err = got
-                .iter()
-                .zip(&want)
-                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-            assert!(err <= 1e-6 * scale, "case {i}: off by {err} of {scale}");
+            // Both kernels sum in the same order.
+            against_direct(shape, n, h, w, 900 + i as u64, 1e-6, i);
         }
         // Rows of whole tiles stay on the direct kernel, and so do rows too long for a band.
         let shape = |cin| ConvShape {
