@@ -24,7 +24,7 @@ use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
 use super::finish8;
-use super::{Call, ConvShape, Epilogue, SyncPtr, LANES, NV};
+use super::{Call, ConvShape, Epilogue, PackedConv, SyncPtr, LANES, NV};
 
 /// Vectors of output channels per register tile.
 const CV: usize = 2;
@@ -55,17 +55,21 @@ pub(super) fn covers(shape: &ConvShape) -> bool {
 }
 
 impl ChannelWeights {
-    /// `weight`: (cout, cin, k, k) row-major.
-    pub(super) fn new(shape: &ConvShape, weight: &[f32]) -> Self {
+    /// The weights of `packed`, from the direct kernel's blocks.
+    pub(super) fn new(packed: &PackedConv) -> Self {
+        let shape = packed.shape;
         let (cin, cout, taps) = (shape.cin, shape.cout, shape.taps());
         let groups = cout.div_ceil(GROUP);
         let mut w = vec![V8::default(); groups * cin * taps * CV];
-        for co in 0..cout {
-            let (g, j) = (co / GROUP, co % GROUP);
-            for ci in 0..cin {
-                for t in 0..taps {
-                    let v = ((g * cin + ci) * taps + t) * CV + j / LANES;
-                    w[v].0[j % LANES] = weight[(co * cin + ci) * taps + t];
+        for &(c0, width) in &packed.blocks {
+            let block = &packed.weights[c0 * cin * taps..][..width * cin * taps];
+            for co in c0..(c0 + width).min(cout) {
+                let (g, j) = (co / GROUP, co % GROUP);
+                for ci in 0..cin {
+                    for t in 0..taps {
+                        let v = ((g * cin + ci) * taps + t) * CV + j / LANES;
+                        w[v].0[j % LANES] = block[(ci * taps + t) * width + co - c0];
+                    }
                 }
             }
         }

@@ -94,8 +94,10 @@ pub struct PackedConv {
     bias: Vec<f32>,
     /// The Winograd transform of the weights, for the shapes [`winograd`] runs.
     winograd: Option<winograd::WinogradWeights>,
-    /// The weights in groups of output channels, for the shapes [`channels`] runs.
-    channels: Option<channels::ChannelWeights>,
+    /// The weights in groups of output channels, for the calls [`channels`] runs: packed from
+    /// `weights` on the first such call (whether a call runs there depends on its input size,
+    /// so layers that never do keep one copy of their weights).
+    channels: std::sync::OnceLock<channels::ChannelWeights>,
 }
 
 impl PackedConv {
@@ -131,8 +133,7 @@ impl PackedConv {
             bias,
             winograd: winograd::covers(&shape)
                 .then(|| winograd::WinogradWeights::new(&shape, weight)),
-            channels: channels::covers(&shape)
-                .then(|| channels::ChannelWeights::new(&shape, weight)),
+            channels: std::sync::OnceLock::new(),
         }
     }
 
@@ -625,10 +626,12 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
             winograd::forward(packed, wino, call, out, &mut buf);
             SCRATCH.with(|s| *s.borrow_mut() = buf);
         }
-        None if packed.channels.is_some()
+        None if channels::covers(&packed.shape)
             && channels::runs(&packed.shape, call.n, call.h, call.w) =>
         {
-            let weights = packed.channels.as_ref().expect("checked");
+            let weights = packed
+                .channels
+                .get_or_init(|| channels::ChannelWeights::new(packed));
             channels::forward(&packed.shape, weights, &packed.bias, call, out);
         }
         None if sampled_hw(&packed.shape, call.h, call.w).is_some() => {
