@@ -49,6 +49,10 @@ pub struct Args {
     /// class weighs as much as a common one.
     #[arg(long)]
     balanced_positives: bool,
+    /// Train only the tensors whose names start with this prefix (e.g. det_head, the detection
+    /// head); the others, batch-norm statistics included, are written as they were loaded
+    #[arg(long)]
+    train_only: Option<String>,
     /// Disable augmentation (rotation, flip, scaling, point dropout).
     #[arg(long)]
     no_augment: bool,
@@ -82,6 +86,7 @@ pub fn run(a: Args) -> osis::Result<()> {
         hard_unknown_share: share("--hard-unknown-share", a.hard_unknown_share, 1.0)?,
         repeat_threshold: share("--repeat-threshold", a.repeat_threshold, 1.0)?,
         balanced_positives: a.balanced_positives,
+        train_only: a.train_only,
         augment: !a.no_augment,
         only: None,
         quiet: false,

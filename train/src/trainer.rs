@@ -68,6 +68,9 @@ pub struct TrainOptions {
     pub repeat_threshold: f64,
     /// Average the positives' BCE per class, then over classes, instead of over all positives.
     pub balanced_positives: bool,
+    /// Train only the tensors whose names start with this (e.g. `det_head`); the others,
+    /// batch-norm statistics included, are written as they were loaded.
+    pub train_only: Option<String>,
     pub augment: bool,
     /// Only use these (sequence, sweep) samples (tests: one sweep).
     pub only: Option<(String, usize)>,
@@ -365,13 +368,27 @@ fn assign(varmap: &VarMap, weights: &Weights) -> Result<()> {
     Ok(())
 }
 
-fn snapshot(varmap: &VarMap, cfg: &ModelConfig, meta: Vec<(&str, String)>) -> Weights {
+/// The varmap's tensors as weights; with `frozen` = (prefix, loaded weights), the tensors whose
+/// names do not start with the prefix are the loaded ones (training mode moved their batch-norm
+/// statistics).
+fn snapshot(
+    varmap: &VarMap,
+    cfg: &ModelConfig,
+    meta: Vec<(&str, String)>,
+    frozen: Option<(&str, &Weights)>,
+) -> Weights {
     let tensors = varmap
         .data()
         .lock()
         .expect("varmap lock")
         .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().copy().expect("copy")))
+        .map(|(k, v)| {
+            let kept = frozen
+                .filter(|(prefix, _)| !k.starts_with(prefix))
+                .and_then(|(_, w)| w.tensors.get(k));
+            let t = kept.unwrap_or_else(|| v.as_tensor());
+            (k.clone(), t.copy().expect("copy"))
+        })
         .collect();
     Weights::with_metadata(
         cfg.clone(),
@@ -439,7 +456,27 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
         weight_decay: 0.0,
         ..Default::default()
     };
-    let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params).map_err(t)?;
+    let vars = match &o.train_only {
+        None => varmap.all_vars(),
+        Some(prefix) => {
+            let vars: Vec<_> = varmap
+                .data()
+                .lock()
+                .expect("varmap lock")
+                .iter()
+                .filter(|(k, _)| k.starts_with(prefix.as_str()))
+                .map(|(_, v)| v.clone())
+                .collect();
+            if vars.is_empty() {
+                return Err(Error::InvalidArgument(format!(
+                    "--train-only {prefix:?}: no tensor's name starts with it (the network's \
+                     are under backbone, det_head and emb_head)"
+                )));
+            }
+            vars
+        }
+    };
+    let mut opt = candle_nn::AdamW::new(vars, params).map_err(t)?;
     let mut items: Vec<(String, usize)> = Vec::new();
     for seq in &ds.sequences {
         for i in 0..ds.num_frames(seq)? {
@@ -613,7 +650,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
                     "iterations": o.iterations, "batch": o.batch, "lr": o.lr, "seed": o.seed,
                     "steps_done": step + 1, "seconds_this_run": secs,
                     "unknown_share": o.unknown_share, "hard_unknown_share": o.hard_unknown_share,
-                    "repeat_threshold": o.repeat_threshold, "balanced_positives": o.balanced_positives, "data_spec": data_spec,
+                    "repeat_threshold": o.repeat_threshold, "balanced_positives": o.balanced_positives,
+                    "train_only": o.train_only, "data_spec": data_spec,
                     "resumed_from": resumed_from,
                     "final_losses": Terms::NAMES.iter().zip(terms.values()).map(|(k, v)| (k.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
                 }).to_string()),
@@ -623,7 +661,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
             } else {
                 o.out.with_extension("ckpt.safetensors")
             };
-            snapshot(&varmap, &cfg, meta).save(&path)?;
+            let frozen = o.train_only.as_deref().map(|prefix| (prefix, &init));
+            snapshot(&varmap, &cfg, meta, frozen).save(&path)?;
         }
     }
     if !o.quiet {

@@ -34,6 +34,7 @@ fn options(data: PathBuf, out: PathBuf, iterations: usize) -> TrainOptions {
         hard_unknown_share: 0.0,
         repeat_threshold: 0.0,
         balanced_positives: false,
+        train_only: None,
         max_points: 1500,
         augment: false,
         only: Some(("00".into(), 2)),
@@ -103,4 +104,41 @@ fn rare_class_options_train_and_are_recorded() {
     let record: serde_json::Value = serde_json::from_str(&w.metadata["osis.training"]).unwrap();
     assert_eq!(record["repeat_threshold"], 1.0);
     assert_eq!(record["balanced_positives"], true);
+}
+
+#[test]
+fn train_only_leaves_every_other_tensor_as_loaded() {
+    let root = data("only");
+    let first = root.join("a.safetensors");
+    train(&options(root.clone(), first.clone(), 2)).unwrap();
+    let out = root.join("b.safetensors");
+    let mut o = options(root.clone(), out.clone(), 5);
+    o.resume = Some(first.clone());
+    o.train_only = Some("det_head".into());
+    train(&o).unwrap();
+    let (a, b) = (
+        osis::Weights::from_file(&first).unwrap(),
+        osis::Weights::from_file(&out).unwrap(),
+    );
+    let same = |name: &str| {
+        let (x, y) = (&a.tensors[name], &b.tensors[name]);
+        let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        flat(x) == flat(y)
+    };
+    let mut changed = 0;
+    for name in a.tensors.keys() {
+        if name.starts_with("det_head") {
+            changed += usize::from(!same(name));
+        } else {
+            // Batch-norm statistics too, which training mode moves.
+            assert!(same(name), "{name} changed");
+        }
+    }
+    assert!(changed > 0, "no detection-head tensor moved");
+    let record: serde_json::Value = serde_json::from_str(&b.metadata["osis.training"]).unwrap();
+    assert_eq!(record["train_only"], "det_head");
+    // A prefix that names nothing is refused.
+    o.train_only = Some("head".into());
+    let err = train(&o).unwrap_err().to_string();
+    assert!(err.contains("--train-only \"head\""), "{err}");
 }
