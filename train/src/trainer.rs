@@ -459,18 +459,20 @@ pub fn train(o: &TrainOptions) -> Result<TrainReport> {
     let vars = match &o.train_only {
         None => varmap.all_vars(),
         Some(prefix) => {
-            let vars: Vec<_> = varmap
-                .data()
-                .lock()
-                .expect("varmap lock")
+            let data = varmap.data().lock().expect("varmap lock");
+            let vars: Vec<_> = data
                 .iter()
                 .filter(|(k, _)| k.starts_with(prefix.as_str()))
                 .map(|(_, v)| v.clone())
                 .collect();
             if vars.is_empty() {
+                let mut tops: Vec<&str> = data.keys().filter_map(|k| k.split('.').next()).collect();
+                tops.sort_unstable();
+                tops.dedup();
                 return Err(Error::InvalidArgument(format!(
                     "--train-only {prefix:?}: no tensor's name starts with it (the network's \
-                     are under backbone, det_head and emb_head)"
+                     are under {})",
+                    tops.join(", ")
                 )));
             }
             vars
