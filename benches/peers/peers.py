@@ -287,7 +287,10 @@ def convs(preset, iterations, threads, rounds):
     ours_ms = [[line["ours_ms"]] for line in lines]
     peer_ms = [[peer(*p)] for p in peers]
     for _ in range(rounds - 1):
-        for mine, line in zip(ours_ms, ours()):
+        again = ours()
+        if [l["conv"] for l in again] != [l["conv"] for l in lines]:
+            raise SystemExit(f"osis bench --convs listed other shapes in a later round ({preset})")
+        for mine, line in zip(ours_ms, again):
             mine.append(line["ours_ms"])
         for theirs, p in zip(peer_ms, peers):
             theirs.append(peer(*p))
