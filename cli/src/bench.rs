@@ -88,7 +88,12 @@ struct Drive {
 
 impl Drive {
     fn new(points: usize) -> Self {
-        let world = World::generate(&mut osis::rng::SplitMix64::new(1), SplitKind::Eval, 10.0);
+        let world = World::generate(
+            &mut osis::rng::SplitMix64::new(1),
+            SplitKind::Eval,
+            10.0,
+            None,
+        );
         let sensor = Sensor::preset("hdl64").expect("a preset");
         let mut drive = Self { world, sensor };
         let probe = drive.sweep(0).0.len() / 4;

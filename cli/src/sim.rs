@@ -24,6 +24,10 @@ pub struct Args {
     /// LiDAR: hdl64 (64 beams), vlp32 (32 beams) or os128 (128 beams).
     #[arg(long, default_value = "hdl64")]
     sensor: String,
+    /// Train splits only: unlabelled random objects (assemblies of boxes, cylinders and
+    /// ellipsoids up to 5.5 m) per 100 m of street, besides the unknown objects. 0 for none.
+    #[arg(long, default_value_t = 0.0)]
+    clutter: f64,
     #[arg(long)]
     out: PathBuf,
     /// Also write OUT/bev.png: the first sweep coloured by group and instance.
@@ -45,6 +49,7 @@ pub fn run(args: Args) -> osis::Result<()> {
         sequences: args.sequences,
         sweeps: args.sweeps,
         sensor,
+        clutter: args.clutter,
     };
     let r = generate(&spec, &args.out)?;
     println!(

@@ -56,6 +56,10 @@ labels! {
     DOG = 107 "dog" Unknown,
     BARRIER = 108 "construction-barrier" Unknown,
     BICYCLE = 109 "bicycle" Unknown,
+    // Random assemblies of boxes, cylinders and ellipsoids, 0.6–5.5 m long and up to 3 m high:
+    // no split's object type, only the extra unlabelled objects of a `train` split generated
+    // with clutter (`SplitSpec::clutter`), so that U is learned from more than small objects.
+    CLUTTER = 110 "clutter" Unknown,
     HORSE = 150 "horse" Rare,
     DEER = 151 "deer" Rare,
     FORKLIFT = 152 "forklift" Rare,
@@ -185,6 +189,10 @@ impl Appearance {
             WHEELCHAIR => [1.0, 0.65, 0.95],
             FALLEN_TREE => [rng.range(4.0, 7.0), 1.2, rng.range(0.5, 0.8)],
             DEBRIS_PILE => [rng.range(1.5, 3.0), rng.range(1.2, 2.5), 0.6],
+            CLUTTER => {
+                let l = rng.range(0.6, 5.5);
+                [l, rng.range(0.4, l.min(2.5)), rng.range(0.3, 3.0)]
+            }
             _ => [1.0, 1.0, 1.0],
         };
         let reflectivity = match label {
@@ -455,7 +463,72 @@ impl Appearance {
                     );
                 }
             }
+            CLUTTER => clutter(&mut p, self.seed, l, w, h),
             _ => p.bx(0.0, 0.0, 0.0, h, l, w, 0.0),
+        }
+    }
+}
+
+/// One random assembly within an l × w × h box: a body (a box, an upright cylinder or an
+/// ellipsoid), standing on the ground or raised on four legs, and up to four more parts on it
+/// or beside it.
+fn clutter(p: &mut Parts, seed: u64, l: f64, w: f64, h: f64) {
+    let mut r = SplitMix64::new(seed);
+    let raised = r.chance(0.3);
+    let z0 = if raised { r.range(0.2, 0.6) * h } else { 0.0 };
+    let top = if raised { h } else { r.range(0.4, 1.0) * h };
+    let (bl, bw) = (l * r.range(0.6, 1.0), w * r.range(0.6, 1.0));
+    let shape = r.below(3);
+    part(p, shape, 0.0, 0.0, z0, top, bl, bw);
+    if raised {
+        let leg = r.range(0.04, 0.25).min(bw / 3.0);
+        for (fx, fy) in [(0.5, 0.5), (0.5, -0.5), (-0.5, 0.5), (-0.5, -0.5)] {
+            p.bx(fx * (bl - leg), fy * (bw - leg), 0.0, z0, leg, leg, 0.0);
+        }
+    }
+    for _ in 0..r.below(5) {
+        let (pl, pw) = (l * r.range(0.1, 0.5), w * r.range(0.1, 0.6));
+        let (px, py) = (r.range(-0.5, 0.5) * (l - pl), r.range(-0.5, 0.5) * (w - pw));
+        // On the body (up to the assembly's height) or on the ground beside it.
+        let (a, b) = if r.chance(0.6) && top < h - 0.1 {
+            (top, r.range(top + 0.1, h))
+        } else {
+            (0.0, r.range(0.2, 1.0) * h)
+        };
+        part(p, r.below(3), px, py, a, b, pl, pw);
+    }
+}
+
+/// A box (0), an upright cylinder (1) or an ellipsoid (2) centred at (px, py), from z0 to z1,
+/// `pl` long and `pw` wide.
+#[allow(clippy::too_many_arguments)]
+fn part(p: &mut Parts, shape: usize, px: f64, py: f64, z0: f64, z1: f64, pl: f64, pw: f64) {
+    let [wx, wy] = p.world(px, py);
+    match shape {
+        0 => p.bx(px, py, z0, z1, pl, pw, 0.0),
+        1 => {
+            let rad = 0.5 * pl.min(pw);
+            p.put(
+                Shape::Frustum {
+                    c: [wx, wy],
+                    z0,
+                    z1,
+                    r0: rad,
+                    r1: rad,
+                },
+                0.0,
+            );
+        }
+        _ => {
+            let yaw = p.yaw;
+            p.put(
+                Shape::Ellipsoid {
+                    c: [wx, wy, 0.5 * (z0 + z1)],
+                    r: [pl / 2.0, pw / 2.0, (z1 - z0) / 2.0],
+                    yaw,
+                },
+                0.0,
+            );
         }
     }
 }

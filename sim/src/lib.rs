@@ -35,6 +35,9 @@ pub struct SplitSpec {
     pub sequences: usize,
     pub sweeps: usize,
     pub sensor: Sensor,
+    /// Unlabelled random objects ([`catalog::CLUTTER`]) per 100 m of street, `train` only; 0 for
+    /// none. The rest of the world is the same with or without them (they may occlude it).
+    pub clutter: f64,
 }
 
 /// What was generated.
@@ -95,7 +98,11 @@ fn mkdir(p: &Path) -> Result<()> {
 fn sequence(spec: &SplitSpec, kind: SplitKind, index: usize, root: &Path) -> Result<SplitReport> {
     let mut rng = SplitMix64::derive(spec.seed, &format!("{}/{index}", spec.split));
     let duration = spec.sweeps as f64 * SWEEP_PERIOD;
-    let world = World::generate(&mut rng, kind, duration);
+    let mut clutter = (spec.clutter > 0.0).then(|| world::Clutter {
+        per_100m: spec.clutter,
+        rng: SplitMix64::derive(spec.seed, &format!("{}/{index}/clutter", spec.split)),
+    });
+    let world = World::generate(&mut rng, kind, duration, clutter.as_mut());
     let dir = root.join("sequences").join(format!("{index:02}"));
     for sub in ["velodyne", "labels", "boxes"] {
         mkdir(&dir.join(sub))?;
@@ -166,6 +173,18 @@ pub fn generate(spec: &SplitSpec, root: &Path) -> Result<SplitReport> {
             "a split needs at least one sequence of one sweep".into(),
         ));
     }
+    if !(spec.clutter.is_finite() && spec.clutter >= 0.0) {
+        return Err(Error::InvalidArgument(format!(
+            "clutter must be a number of objects per 100 m, 0 or more; got {}",
+            spec.clutter
+        )));
+    }
+    if spec.clutter > 0.0 && kind != SplitKind::Train {
+        return Err(Error::InvalidArgument(format!(
+            "clutter is for train splits only (the `{}` split keeps the benchmark's contents)",
+            spec.split
+        )));
+    }
     if spec.sequences > 100 {
         return Err(Error::InvalidArgument(
             "at most 100 sequences (two-digit sequence folders)".into(),
@@ -199,10 +218,11 @@ fn write_readme(spec: &SplitSpec, table: &ClassTable, r: &SplitReport, root: &Pa
     let mut s = format!(
         "# Sim4D `{}` split (seed {}, sensor {})\n\n\
          {} sequences × {} sweeps at 10 Hz, {} points ({:.0} per sweep). Regenerate with\n\
-         `osis sim --split {} --seed {} --sequences {} --sweeps {} --sensor {} --out DIR`: the same\n\
+         `osis sim --split {} --seed {} --sequences {} --sweeps {} --sensor {}{} --out DIR`: the same\n\
          command writes the same bytes.\n\n",
         spec.split, spec.seed, spec.sensor.name, spec.sequences, spec.sweeps, r.points,
-        r.points as f64 / r.sweeps.max(1) as f64, spec.split, spec.seed, spec.sequences, spec.sweeps, spec.sensor.name
+        r.points as f64 / r.sweeps.max(1) as f64, spec.split, spec.seed, spec.sequences, spec.sweeps, spec.sensor.name,
+        if spec.clutter > 0.0 { format!(" --clutter {}", spec.clutter) } else { String::new() }
     );
     s.push_str(
         "## Layout (SemanticKITTI)\n\n\
@@ -220,8 +240,18 @@ fn write_readme(spec: &SplitSpec, table: &ClassTable, r: &SplitReport, root: &Pa
          (group `background`); in `val` and `test` they are annotated (group `unknown`). Rare types\n\
          (horse, deer, forklift, tractor, wheelchair, fallen tree, debris pile) appear only in `rare`.\n\
          Sweeps are instantaneous (no rolling shutter). Noise: 2 cm range noise along the ray, 1.5 %\n\
-         dropouts, rare spurious returns (label 0, void); intensity = reflectivity × |cos incidence|.\n\n\
-         ## Contents\n\n| id | name | group | points | instances |\n|---|---|---|---|---|\n",
+         dropouts, rare spurious returns (label 0, void); intensity = reflectivity × |cos incidence|.\n\n",
+    );
+    if spec.clutter > 0.0 {
+        s.push_str(&format!(
+            "This split has {} clutter objects per 100 m of street on top of its unknown objects: random\n\
+             assemblies of boxes, cylinders and ellipsoids up to 5.5 m long and 3 m high, label `clutter`, no\n\
+             instance ids. No other split has them.\n\n",
+            spec.clutter
+        ));
+    }
+    s.push_str(
+        "## Contents\n\n| id | name | group | points | instances |\n|---|---|---|---|---|\n",
     );
     for l in &table.labels {
         let pts = r.points_by_label.get(&(l.id as u16)).copied().unwrap_or(0);

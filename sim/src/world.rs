@@ -26,6 +26,14 @@ pub enum SplitKind {
     Rare,
 }
 
+/// Random objects of no split's type ([`cat::CLUTTER`]) added to a world, placed where unknown
+/// objects go.
+pub struct Clutter {
+    /// Objects per 100 m of street.
+    pub per_100m: f64,
+    pub rng: SplitMix64,
+}
+
 /// An object moving (or standing) on the ground.
 #[derive(Clone, Debug)]
 pub struct Agent {
@@ -88,8 +96,14 @@ fn static_box(
 }
 
 impl World {
-    /// The world of one sequence of `duration` seconds.
-    pub fn generate(rng: &mut SplitMix64, kind: SplitKind, duration: f64) -> Self {
+    /// The world of one sequence of `duration` seconds, with extra unlabelled clutter objects
+    /// where `clutter` says (train splits).
+    pub fn generate(
+        rng: &mut SplitMix64,
+        kind: SplitKind,
+        duration: f64,
+        clutter: Option<&mut Clutter>,
+    ) -> Self {
         let ego_speed = rng.range(4.0, 11.0);
         let (x0, x1) = (-70.0, ego_speed * duration + 90.0);
         let mut statics = Vec::new();
@@ -324,8 +338,7 @@ impl World {
             _ => cat::UNKNOWN_TYPES,
         };
         let count = (length / if kind == SplitKind::Rare { 12.0 } else { 8.0 }) as usize;
-        for _ in 0..count {
-            let label = types[rng.below(types.len())];
+        let mut place = |agents: &mut Vec<Agent>, rng: &mut SplitMix64, label: u16| {
             let heading = rng.range(-std::f64::consts::PI, std::f64::consts::PI);
             let u = rng.unit();
             let known: Vec<usize> = (0..agents.len())
@@ -349,7 +362,7 @@ impl World {
                 };
                 let speed = if a.speed < 3.0 { a.speed } else { 0.0 };
                 add(
-                    &mut agents,
+                    agents,
                     rng,
                     label,
                     start,
@@ -375,7 +388,17 @@ impl World {
                 } else {
                     0.0
                 };
-                add(&mut agents, rng, label, [x, y], heading, speed, gait);
+                add(agents, rng, label, [x, y], heading, speed, gait);
+            }
+        };
+        for _ in 0..count {
+            let label = types[rng.below(types.len())];
+            place(&mut agents, rng, label);
+        }
+        // Clutter from a stream of its own, so that a split without it is the same as before.
+        if let Some(c) = clutter {
+            for _ in 0..(length / 100.0 * c.per_100m) as usize {
+                place(&mut agents, &mut c.rng, cat::CLUTTER);
             }
         }
         Self {

@@ -12,6 +12,7 @@ fn spec(split: &str, seed: u64) -> SplitSpec {
         sequences: 2,
         sweeps: 3,
         sensor: Sensor::preset("vlp32").unwrap(),
+        clutter: 0.0,
     }
 }
 
@@ -75,4 +76,52 @@ fn bad_specs_are_refused() {
     let mut s = spec("train", 1);
     s.sweeps = 0;
     assert!(generate(&s, &tmp("y")).is_err());
+}
+
+#[test]
+fn clutter_adds_unlabelled_objects_to_train_splits_only() {
+    let (plain, a, b) = (tmp("plain"), tmp("clutter-a"), tmp("clutter-b"));
+    let mut s = spec("train", 9);
+    generate(&s, &plain).unwrap();
+    s.clutter = 20.0;
+    generate(&s, &a).unwrap();
+    generate(&s, &b).unwrap();
+    assert!(files(&a) == files(&b), "same clutter spec, different bytes");
+    let count = |root: &Path| {
+        let ds = osis::dataset::Dataset::open(root).unwrap();
+        let (mut points, mut with_instance) = (0, 0);
+        for seq in &ds.sequences {
+            for t in 0..3 {
+                for &l in ds.frame(seq, t).unwrap().labels.unwrap().iter() {
+                    let (label, instance) = osis::io::unpack_label(l);
+                    if label == osis_sim::catalog::CLUTTER as u32 {
+                        points += 1;
+                        with_instance += (instance != 0) as usize;
+                    }
+                }
+            }
+        }
+        (points, with_instance)
+    };
+    assert_eq!(count(&plain), (0, 0));
+    let (points, with_instance) = count(&a);
+    assert!(points > 1000, "only {points} clutter points");
+    assert_eq!(with_instance, 0, "clutter carries no instance ids");
+    // The clutter has a stream of its own: the ego path and everything else drawn stay.
+    let read = |root: &Path, f: &str| std::fs::read(root.join("sequences/01").join(f)).unwrap();
+    assert_eq!(read(&plain, "poses.txt"), read(&a, "poses.txt"));
+    let readme = std::fs::read_to_string(a.join("README.md")).unwrap();
+    assert!(readme.contains("--clutter 20 --out DIR"), "{readme}");
+
+    s.split = "val".into();
+    let e = generate(&s, &tmp("v")).unwrap_err().to_string();
+    assert!(e.contains("train splits only"), "{e}");
+    for bad in [-1.0, f64::NAN] {
+        s.clutter = bad;
+        let e = generate(&s, &tmp("n")).unwrap_err().to_string();
+        assert!(e.contains("clutter must be"), "{e}");
+    }
+    for d in [plain, a, b] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
 }

@@ -14,6 +14,7 @@ fn data(name: &str) -> PathBuf {
         sequences: 1,
         sweeps: 3,
         sensor: Sensor::preset("vlp32").unwrap(),
+        clutter: 0.0,
     };
     generate(&spec, &root).unwrap();
     root
