@@ -171,6 +171,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
     };
     let overrides = Overrides {
         score_threshold: args.score_threshold,
+        class_score_thresholds: None,
         dbscan_eps: args.dbscan_eps,
         dbscan_min_points: args.dbscan_min_points,
         k_nearest: args.k_nearest,
@@ -242,6 +243,12 @@ pub struct TuneArgs {
     /// (default: the weights' own).
     #[command(flatten)]
     ground: GroundArgs,
+    /// Then refine the per-class picks jointly: move one class's τ at a time over the grid
+    /// while the sum over the splits of UQ + known-thing PQ + stuff PQ rises (a false
+    /// detection on an unknown object costs UQ, which a class's own PQ does not see). One
+    /// prediction run over every split per τ tried.
+    #[arg(long)]
+    joint: bool,
 }
 
 pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
@@ -268,6 +275,16 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         args.range,
         &fixed,
         &work,
+        args.joint,
+        |step, kept| {
+            let taus: Vec<String> = step.thresholds.iter().map(|t| t.to_string()).collect();
+            eprintln!(
+                "joint: τ = {} → {:.1}{}",
+                taus.join(", "),
+                step.sum,
+                if kept { " (kept)" } else { "" }
+            );
+        },
     );
     // The predictions are scratch; they go whatever the outcome.
     let _ = std::fs::remove_dir_all(&work);
@@ -288,13 +305,30 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         }
         println!();
     }
-    for ((c, t), n) in report
-        .classes
-        .iter()
-        .zip(&report.picked)
-        .zip(&report.instances)
-    {
+    // The best PQ of each class (where the joint refinement starts).
+    let by_pq = report
+        .joint
+        .as_ref()
+        .map_or(&report.picked, |path| &path[0].thresholds);
+    for ((c, t), n) in report.classes.iter().zip(by_pq).zip(&report.instances) {
         println!("{c}: τ = {t} ({n} instances)");
+    }
+    if let Some(path) = &report.joint {
+        println!("joint refinement (UQ + known-thing PQ + stuff PQ, summed over the splits):");
+        for (i, step) in path.iter().enumerate() {
+            let taus: Vec<String> = step.thresholds.iter().map(|t| t.to_string()).collect();
+            let splits: Vec<String> = step.splits.iter().map(|v| format!("{v:.1}")).collect();
+            println!(
+                "  {} τ = {}: {:.1} ({})",
+                if i == 0 { "start" } else { "moved" },
+                taus.join(", "),
+                step.sum,
+                splits.join(" + ")
+            );
+        }
+        for (c, t) in report.classes.iter().zip(&report.picked) {
+            println!("{c}: τ = {t} (joint)");
+        }
     }
     println!("k nearest thing anchors per point: {}", report.k_nearest);
     match report.thing_box_margin {

@@ -177,8 +177,8 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
     ]);
     let (w, tuned) = (tmp("tune.safetensors"), tmp("tuned.safetensors"));
     ok(&["init", "--preset", "tiny", "--seed", "3", "--out", s(&w)]);
-    let tune = |grid: &str| {
-        osis(&[
+    let tune = |grid: &str, more: &[&str]| {
+        let mut a = vec![
             "tune",
             "--weights",
             s(&w),
@@ -188,9 +188,11 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
             s(&tuned),
             "--grid",
             grid,
-        ])
+        ];
+        a.extend_from_slice(more);
+        osis(&a)
     };
-    let run = tune("0,1");
+    let run = tune("0,1", &[]);
     assert!(
         run.status.success(),
         "{}",
@@ -228,7 +230,53 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
     // The same tensors: only the config and metadata changed.
     let before = osis::Weights::from_file(&w).unwrap();
     assert_eq!(before.tensors.len(), t.tensors.len());
-    let bad = tune("0.5,2");
+    assert!(record["report"]["joint"].is_null());
+    let bad = tune("0.5,2", &[]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("τ grid"));
+
+    // The joint refinement starts from the per-class picks, keeps only moves that raise the
+    // sum, and ends on the τ it writes.
+    let run = tune("0,0.5,1", &["--joint"]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let out = String::from_utf8(run.stdout).unwrap();
+    assert!(out.contains("joint refinement"), "{out}");
+    let t = osis::Weights::from_file(&tuned).unwrap();
+    let record: serde_json::Value = serde_json::from_str(&t.metadata["osis.tuning"]).unwrap();
+    let path = record["report"]["joint"].as_array().unwrap();
+    let taus = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    let sums: Vec<f64> = path.iter().map(|p| p["sum"].as_f64().unwrap()).collect();
+    assert!(sums.windows(2).all(|w| w[1] > w[0]), "{sums:?}");
+    for p in path {
+        let splits = p["splits"].as_array().unwrap();
+        assert_eq!(splits.len(), 1);
+        assert!((splits[0].as_f64().unwrap() - p["sum"].as_f64().unwrap()).abs() < 1e-9);
+    }
+    let first = taus(&path[0]["thresholds"]);
+    let last = taus(&path[path.len() - 1]["thresholds"]);
+    assert_eq!(t.config.inference.class_score_thresholds, last);
+    // Where the PQ pass picked, the start is; what the joint pass moved stays on the grid.
+    let pq = record["report"]["pq"].as_array().unwrap();
+    for (c, (&a, &b)) in first.iter().zip(&last).enumerate() {
+        if instances[c].as_u64() == Some(0) {
+            assert_eq!(a, b);
+            continue;
+        }
+        let best = (0..3)
+            .map(|g| pq[g][c].as_f64().unwrap())
+            .fold(f64::MIN, f64::max);
+        let at = [0.0, 0.5, 1.0].iter().position(|&g| g == a).unwrap();
+        assert_eq!(pq[at][c].as_f64().unwrap(), best, "{first:?}");
+        assert!([0.0, 0.5, 1.0].contains(&b), "{last:?}");
+    }
 }

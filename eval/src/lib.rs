@@ -242,6 +242,8 @@ pub struct PredictReport {
 pub struct Overrides {
     /// One τ for every class (replaces the per-class ones).
     pub score_threshold: Option<f32>,
+    /// One τ per thing class (over `score_threshold`, where both are given).
+    pub class_score_thresholds: Option<Vec<f32>>,
     /// DBSCAN's radius over eq. (2).
     pub dbscan_eps: Option<f32>,
     /// DBSCAN's minimum neighbourhood of a core point.
@@ -263,6 +265,9 @@ impl Overrides {
     pub fn apply(&self, mut inf: InferenceConfig) -> InferenceConfig {
         if let Some(tau) = self.score_threshold {
             inf.set_score_threshold(tau);
+        }
+        if let Some(taus) = &self.class_score_thresholds {
+            inf.class_score_thresholds = taus.clone();
         }
         if let Some(eps) = self.dbscan_eps {
             inf.dbscan_eps = eps;
@@ -555,8 +560,17 @@ mod tests {
                 unknown_clearance: None,
             })),
             ground_removal: Some(Some(0.25)),
+            class_score_thresholds: None,
         };
         let inf = o.apply(base.clone());
+        // One τ for all replaces the per-class ones; per-class ones given go over it.
+        assert!(inf.class_score_thresholds.is_empty());
+        let per_class = Overrides {
+            class_score_thresholds: Some(vec![0.5, 0.6, 0.1]),
+            ..o.clone()
+        }
+        .apply(base.clone());
+        assert_eq!(per_class.thresholds(3), [0.5, 0.6, 0.1]);
         assert_eq!(inf.ground_gate.as_ref().map(|g| g.max_height), Some(0.1));
         assert_eq!(inf.ground_removal, Some(0.25));
         assert_eq!(

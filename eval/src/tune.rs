@@ -2,6 +2,11 @@
 //! at each τ of a grid (one τ for all classes), and each known-thing class takes the τ at
 //! which its PQ, pooled over the splits, is highest. A rare class's scores run lower than a
 //! common class's, so one τ for all is a poor compromise.
+//!
+//! A class's own PQ does not see what its false detections cost the others: a detection on an
+//! unknown object takes that object's points from U. The joint refinement starts from the
+//! per-class picks and moves one class's τ at a time over the grid, keeping a move where it
+//! raises the sum over the splits of UQ + known-thing PQ + stuff PQ, until a pass moves none.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -41,6 +46,19 @@ pub struct TuneReport {
     /// The ground removal's height while tuning (None: none).
     #[serde(serialize_with = "shortest_opt")]
     pub ground_removal: Option<f32>,
+    /// The joint refinement's path, if it ran: the per-class picks first, then every move it
+    /// kept. `picked` is its last τ.
+    pub joint: Option<Vec<JointStep>>,
+}
+
+/// One point of the joint refinement: per-class τ and what they scored.
+#[derive(Clone, Debug, Serialize)]
+pub struct JointStep {
+    #[serde(serialize_with = "shortest")]
+    pub thresholds: Vec<f32>,
+    /// Per split, UQ + known-thing PQ + stuff PQ (%); `sum` adds them up.
+    pub splits: Vec<f64>,
+    pub sum: f64,
 }
 
 /// An f32 as the f64 of its shortest decimal form (0.9995, not 0.9994999766349792), which is
@@ -89,7 +107,10 @@ fn shortest_gate<S: serde::Serializer>(
 /// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`), with the
 /// settings of `fixed` over the model's (its τ, if any, is replaced by the grid's). Each class
 /// takes its best PQ on the grid (the higher τ on a tie); a class absent from every split
-/// keeps the model's τ.
+/// keeps the model's τ. With `joint`, the picks are then refined as the module says (a move
+/// must raise the sum; ties keep the τ before), and `heard` hears of every τ it scores and
+/// whether it kept it.
+#[allow(clippy::too_many_arguments)]
 pub fn tune_thresholds(
     model: Arc<Model>,
     datasets: &[Dataset],
@@ -98,6 +119,8 @@ pub fn tune_thresholds(
     range: Option<f32>,
     fixed: &Overrides,
     work: &Path,
+    joint: bool,
+    mut heard: impl FnMut(&JointStep, bool),
 ) -> Result<TuneReport> {
     if grid.is_empty() || grid.iter().any(|t| !(0.0..=1.0).contains(t)) {
         return Err(Error::InvalidArgument(format!(
@@ -150,7 +173,7 @@ pub fn tune_thresholds(
         pq.push(pooled.iter().map(|c| c.panoptic().pq).collect::<Vec<_>>());
     }
     let default = cfg.inference.score_threshold;
-    let picked = (0..things.len())
+    let mut picked: Vec<f32> = (0..things.len())
         .map(|c| {
             if instances[c] == 0 {
                 return default;
@@ -165,6 +188,61 @@ pub fn tune_thresholds(
             grid[best]
         })
         .collect();
+    let joint = if joint {
+        let score = |thresholds: &[f32]| -> Result<JointStep> {
+            let mut splits = Vec::with_capacity(datasets.len());
+            for (d, ds) in datasets.iter().enumerate() {
+                let out = work.join(format!("joint-split{d}"));
+                let overrides = Overrides {
+                    class_score_thresholds: Some(thresholds.to_vec()),
+                    ..fixed.clone()
+                };
+                predict(
+                    ds,
+                    Some(model.clone()),
+                    &Method::Osis { beta: None },
+                    &overrides,
+                    &out,
+                )?;
+                let s = evaluate(ds, &out, min_points, range)?;
+                splits.push(s.unknown_uq + s.thing_pq + s.stuff_pq);
+            }
+            Ok(JointStep {
+                thresholds: thresholds.to_vec(),
+                sum: splits.iter().sum(),
+                splits,
+            })
+        };
+        let mut path = vec![score(&picked)?];
+        heard(&path[0], true);
+        let mut tried = vec![picked.clone()];
+        loop {
+            let before = path.len();
+            for c in (0..things.len()).filter(|&c| instances[c] > 0) {
+                for &tau in grid {
+                    let mut t = picked.clone();
+                    t[c] = tau;
+                    if tried.contains(&t) {
+                        continue;
+                    }
+                    tried.push(t.clone());
+                    let step = score(&t)?;
+                    let kept = step.sum > path.last().expect("the start is scored").sum;
+                    heard(&step, kept);
+                    if kept {
+                        picked = t;
+                        path.push(step);
+                    }
+                }
+            }
+            if path.len() == before {
+                break;
+            }
+        }
+        Some(path)
+    } else {
+        None
+    };
     Ok(TuneReport {
         classes: things.iter().map(|c| c.name.clone()).collect(),
         grid: grid.to_vec(),
@@ -175,5 +253,6 @@ pub fn tune_thresholds(
         thing_box_margin: tuned.thing_box_margin,
         ground_gate: tuned.ground_gate.clone(),
         ground_removal: tuned.ground_removal,
+        joint,
     })
 }
