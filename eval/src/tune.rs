@@ -16,7 +16,7 @@ use osis::dataset::Dataset;
 use osis::{Error, Model, Result};
 use serde::Serialize;
 
-use crate::metrics::Counts;
+use crate::metrics::{Counts, Summary};
 use crate::{evaluate, predict, Method, Overrides};
 
 /// What [`tune_thresholds`] found.
@@ -104,6 +104,20 @@ fn shortest_gate<S: serde::Serializer>(
         .serialize(s)
 }
 
+/// The OSIS method's predictions of `ds` under `overrides`, written to `out`, and their scores.
+fn osis_on(
+    model: &Arc<Model>,
+    ds: &Dataset,
+    overrides: &Overrides,
+    out: &Path,
+    min_points: u64,
+    range: Option<f32>,
+) -> Result<Summary> {
+    let osis = Method::Osis { beta: None };
+    predict(ds, Some(model.clone()), &osis, overrides, out)?;
+    evaluate(ds, out, min_points, range)
+}
+
 /// Pick a τ per thing class of `model` on `datasets` (predictions go under `work`), with the
 /// settings of `fixed` over the model's (its τ, if any, is replaced by the grid's). Each class
 /// takes its best PQ on the grid (the higher τ on a tie); a class absent from every split
@@ -144,19 +158,12 @@ pub fn tune_thresholds(
     for (g, &tau) in grid.iter().enumerate() {
         let mut pooled = vec![Counts::default(); things.len()];
         for (d, ds) in datasets.iter().enumerate() {
-            let out = work.join(format!("tau{g}-split{d}"));
             let overrides = Overrides {
                 score_threshold: Some(tau),
                 ..fixed.clone()
             };
-            predict(
-                ds,
-                Some(model.clone()),
-                &Method::Osis { beta: None },
-                &overrides,
-                &out,
-            )?;
-            let summary = evaluate(ds, &out, min_points, range)?;
+            let out = work.join(format!("tau{g}-split{d}"));
+            let summary = osis_on(&model, ds, &overrides, &out, min_points, range)?;
             for (acc, class) in pooled.iter_mut().zip(&things) {
                 if let Some(r) = summary.classes.iter().find(|r| r.id == class.label_id) {
                     acc.tp += r.counts.tp;
@@ -192,19 +199,12 @@ pub fn tune_thresholds(
         let score = |thresholds: &[f32]| -> Result<JointStep> {
             let mut splits = Vec::with_capacity(datasets.len());
             for (d, ds) in datasets.iter().enumerate() {
-                let out = work.join(format!("joint-split{d}"));
                 let overrides = Overrides {
                     class_score_thresholds: Some(thresholds.to_vec()),
                     ..fixed.clone()
                 };
-                predict(
-                    ds,
-                    Some(model.clone()),
-                    &Method::Osis { beta: None },
-                    &overrides,
-                    &out,
-                )?;
-                let s = evaluate(ds, &out, min_points, range)?;
+                let out = work.join(format!("joint-split{d}"));
+                let s = osis_on(&model, ds, &overrides, &out, min_points, range)?;
                 splits.push(s.unknown_uq + s.thing_pq + s.stuff_pq);
             }
             Ok(JointStep {

@@ -478,8 +478,9 @@ fn clutter(p: &mut Parts, seed: u64, l: f64, w: f64, h: f64) {
     let z0 = if raised { r.range(0.2, 0.6) * h } else { 0.0 };
     let top = if raised { h } else { r.range(0.4, 1.0) * h };
     let (bl, bw) = (l * r.range(0.6, 1.0), w * r.range(0.6, 1.0));
-    let shape = r.below(3);
-    part(p, shape, 0.0, 0.0, z0, top, bl, bw);
+    let solids = [Solid::Box, Solid::Cylinder, Solid::Ellipsoid];
+    let body = solids[r.below(3)];
+    p.solid(body, 0.0, 0.0, z0, top, bl, bw, 0.0);
     if raised {
         let leg = r.range(0.04, 0.25).min(bw / 3.0);
         for (fx, fy) in [(0.5, 0.5), (0.5, -0.5), (-0.5, 0.5), (-0.5, -0.5)] {
@@ -495,42 +496,15 @@ fn clutter(p: &mut Parts, seed: u64, l: f64, w: f64, h: f64) {
         } else {
             (0.0, r.range(0.2, 1.0) * h)
         };
-        part(p, r.below(3), px, py, a, b, pl, pw);
+        p.solid(solids[r.below(3)], px, py, a, b, pl, pw, 0.0);
     }
 }
 
-/// A box (0), an upright cylinder (1) or an ellipsoid (2) centred at (px, py), from z0 to z1,
-/// `pl` long and `pw` wide.
-#[allow(clippy::too_many_arguments)]
-fn part(p: &mut Parts, shape: usize, px: f64, py: f64, z0: f64, z1: f64, pl: f64, pw: f64) {
-    let [wx, wy] = p.world(px, py);
-    match shape {
-        0 => p.bx(px, py, z0, z1, pl, pw, 0.0),
-        1 => {
-            let rad = 0.5 * pl.min(pw);
-            p.put(
-                Shape::Frustum {
-                    c: [wx, wy],
-                    z0,
-                    z1,
-                    r0: rad,
-                    r1: rad,
-                },
-                0.0,
-            );
-        }
-        _ => {
-            let yaw = p.yaw;
-            p.put(
-                Shape::Ellipsoid {
-                    c: [wx, wy, 0.5 * (z0 + z1)],
-                    r: [pl / 2.0, pw / 2.0, (z1 - z0) / 2.0],
-                    yaw,
-                },
-                0.0,
-            );
-        }
-    }
+#[derive(Clone, Copy)]
+enum Solid {
+    Box,
+    Cylinder,
+    Ellipsoid,
 }
 
 /// Places an object's parts, given in its local frame (x forward, y left, z up from the ground).
@@ -563,15 +537,40 @@ impl Parts<'_> {
     /// A box centred at (px, py) from z0 to z1, `pl` long and `pw` wide.
     #[allow(clippy::too_many_arguments)]
     fn bx(&mut self, px: f64, py: f64, z0: f64, z1: f64, pl: f64, pw: f64, porosity: f32) {
+        self.solid(Solid::Box, px, py, z0, z1, pl, pw, porosity);
+    }
+
+    /// A solid centred at (px, py) from z0 to z1, `pl` long and `pw` wide (a cylinder's
+    /// diameter is the smaller of the two).
+    #[allow(clippy::too_many_arguments)]
+    fn solid(
+        &mut self,
+        kind: Solid,
+        px: f64,
+        py: f64,
+        z0: f64,
+        z1: f64,
+        pl: f64,
+        pw: f64,
+        porosity: f32,
+    ) {
         let [wx, wy] = self.world(px, py);
-        let yaw = self.yaw;
-        self.put(
-            Shape::Box {
-                c: [wx, wy, 0.5 * (z0 + z1)],
-                half: [pl / 2.0, pw / 2.0, (z1 - z0) / 2.0],
-                yaw,
-            },
-            porosity,
+        let (c, r) = (
+            [wx, wy, 0.5 * (z0 + z1)],
+            [pl / 2.0, pw / 2.0, (z1 - z0) / 2.0],
         );
+        let yaw = self.yaw;
+        let shape = match kind {
+            Solid::Box => Shape::Box { c, half: r, yaw },
+            Solid::Cylinder => Shape::Frustum {
+                c: [wx, wy],
+                z0,
+                z1,
+                r0: r[0].min(r[1]),
+                r1: r[0].min(r[1]),
+            },
+            Solid::Ellipsoid => Shape::Ellipsoid { c, r, yaw },
+        };
+        self.put(shape, porosity);
     }
 }
