@@ -192,11 +192,32 @@ typedef struct {
    * The same for U (not in the paper): a point the association puts on U but that lies
    * less than this height (m, ≥ 0) above the ground gate's floor competes again without U
    * and the things, and goes to a stuff class. 0: none. Negative: the model's setting.
-   * Refused on a model without a ground gate. The last field so far: a struct from an older
-   * header, which ends before a field, is still accepted (the fields it lacks take their
-   * defaults).
+   * Refused on a model without a ground gate.
    */
   double unknown_clearance;
+  /**
+   * The fragment absorption (not in the paper): a known-thing instance with a point within
+   * `absorb_gap` of a point of an unknown instance that has at least this many times its
+   * points (≥ 0) joins it, as a fragment of an unknown object. `INFINITY`: none, as in the
+   * paper. Negative: the model's setting. On a model without an absorption of its own, give
+   * `absorb_gap` too.
+   */
+  double absorb_ratio;
+  /**
+   * The fragment absorption's gap (m, 3D, > 0): how close to the unknown instance a point
+   * of the thing must come to touch it. Negative: the model's setting. Refused where there
+   * is no absorption (the model has none and `absorb_ratio` sets none, or `absorb_ratio` is
+   * `INFINITY`).
+   */
+  double absorb_gap;
+  /**
+   * The fragment absorption's contact: the share of the thing's points (in [0, 1]) that
+   * must touch the unknown instance. Negative: the model's setting (0 where `absorb_ratio`
+   * sets an absorption on a model without one). Refused where there is no absorption. The
+   * last field so far: a struct from an older header, which ends before a field, is still
+   * accepted (the fields it lacks take their defaults).
+   */
+  double absorb_contact;
 } osis_options;
 
 /**

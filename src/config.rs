@@ -100,6 +100,10 @@ pub struct InferenceConfig {
     /// (whose data has every kind of ground as a known stuff class).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_removal: Option<f32>,
+    /// Fragment absorption (not in the paper): where set, a known-thing instance that touches
+    /// a larger unknown instance joins it (see [`Absorption`]). None: as in the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub absorption: Option<Absorption>,
     /// β of eq. (2): weight of the 3D distance against the embedding distance in DBSCAN.
     pub beta: f32,
     /// DBSCAN radius in the combined space of eq. (2).
@@ -130,6 +134,25 @@ pub struct GroundGate {
     /// down to the ground.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub unknown_clearance: Option<f32>,
+}
+
+/// When a known-thing instance is taken for a fragment of an unknown object: the wheel of a
+/// tractor detected as a motorbike, the front of a deer detected as a pedestrian. Such a
+/// detection claims part of the object, and U gets the rest: neither piece then matches the
+/// object. A thing instance joins an unknown instance (the largest such one) that has at
+/// least `min_ratio` times its points, where at least `min_contact` of its points lie within
+/// `max_gap` of that instance: its points become unknown points of the object. The contact
+/// tells a cut through one object (a whole cross-section touches) from a car parked beside a
+/// cone (a few points touch).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Absorption {
+    /// How many times the thing instance's points the unknown instance must have (≥ 0).
+    pub min_ratio: f32,
+    /// The share of the thing instance's points (in [0, 1]) that must lie within `max_gap`
+    /// of the unknown instance.
+    pub min_contact: f32,
+    /// How close (m, 3D) a point must come to count as touching (> 0).
+    pub max_gap: f32,
 }
 
 /// The widest x or y span (m) of a region: its [`GROUND_CELL`] squares then number at most
@@ -230,6 +253,26 @@ impl InferenceConfig {
             .filter(|h| !(h.is_finite() && *h >= 0.0))
         {
             return bad(format!("ground_removal must be finite and ≥ 0, got {h}"));
+        }
+        if let Some(a) = &self.absorption {
+            if !(a.min_ratio.is_finite() && a.min_ratio >= 0.0) {
+                return bad(format!(
+                    "absorption.min_ratio must be finite and ≥ 0, got {}",
+                    a.min_ratio
+                ));
+            }
+            if !(0.0..=1.0).contains(&a.min_contact) {
+                return bad(format!(
+                    "absorption.min_contact must be in [0, 1], got {}",
+                    a.min_contact
+                ));
+            }
+            if !(a.max_gap.is_finite() && a.max_gap > 0.0) {
+                return bad(format!(
+                    "absorption.max_gap must be finite and > 0, got {}",
+                    a.max_gap
+                ));
+            }
         }
         if let Some(g) = &self.ground_gate {
             if !(g.max_height.is_finite() && g.max_height >= 0.0) {
@@ -356,6 +399,7 @@ impl ModelConfig {
                 thing_box_margin: None,
                 ground_gate: None,
                 ground_removal: None,
+                absorption: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -400,6 +444,7 @@ impl ModelConfig {
                 thing_box_margin: None,
                 ground_gate: None,
                 ground_removal: None,
+                absorption: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
                 dbscan_min_points: 5,
@@ -440,6 +485,7 @@ impl ModelConfig {
                 thing_box_margin: None,
                 ground_gate: None,
                 ground_removal: None,
+                absorption: None,
                 beta: 0.5,
                 dbscan_eps: 0.8,
                 dbscan_min_points: 3,
@@ -704,6 +750,54 @@ mod tests {
             c.inference.ground_removal = Some(bad);
             let e = c.validate().unwrap_err().to_string();
             assert!(e.contains("ground_removal"), "{e}");
+        }
+    }
+
+    #[test]
+    fn an_absorption_is_a_ratio_and_a_gap() {
+        let mut c = ModelConfig::default_preset();
+        // Files written before the field existed have none.
+        assert!(!c.to_json().contains("absorption"));
+        let good = Absorption {
+            min_ratio: 0.2,
+            min_contact: 0.1,
+            max_gap: 0.3,
+        };
+        c.inference.absorption = Some(good);
+        c.validate().unwrap();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        c.inference.absorption = Some(Absorption {
+            min_ratio: 0.0,
+            ..good
+        });
+        c.validate().unwrap();
+        for (bad, want) in [
+            (-0.1, "min_ratio"),
+            (f32::NAN, "min_ratio"),
+            (f32::INFINITY, "min_ratio"),
+        ] {
+            c.inference.absorption = Some(Absorption {
+                min_ratio: bad,
+                ..good
+            });
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(want), "{e}");
+        }
+        for bad in [-0.1, 1.1, f32::NAN] {
+            c.inference.absorption = Some(Absorption {
+                min_contact: bad,
+                ..good
+            });
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("min_contact"), "{e}");
+        }
+        for bad in [0.0, -0.3, f32::NAN, f32::INFINITY] {
+            c.inference.absorption = Some(Absorption {
+                max_gap: bad,
+                ..good
+            });
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("max_gap"), "{e}");
         }
     }
 

@@ -1,6 +1,6 @@
 //! The pipeline in data-flow order: history → BEV → network → decode → associate → cluster →
-//! result. A [`Model`] is loaded once and shared (Send + Sync); each sensor stream has its own
-//! [`Session`] with its sweep history.
+//! fragments → result. A [`Model`] is loaded once and shared (Send + Sync); each sensor stream
+//! has its own [`Session`] with its sweep history.
 
 use std::path::Path;
 use std::sync::atomic::AtomicU64;
@@ -15,9 +15,13 @@ use crate::cluster::{Dbscan, NOISE};
 use crate::config::{ClassKind, InferenceConfig, ModelConfig};
 use crate::decode::{self, Anchor, Prototype};
 use crate::error::{Error, Result};
+use crate::fragments;
 use crate::ground::{Floor, GroundGrid};
 use crate::network::{Network, Workspace};
-use crate::result::{Box3, Instance, Segmentation, Timings, CLASS_IGNORED, CLASS_UNKNOWN};
+use crate::result::{
+    centroid_and_height, fit_box, Box3, Instance, Segmentation, Timings, CLASS_IGNORED,
+    CLASS_UNKNOWN,
+};
 use crate::sweep::{History, PushReport, Sweep};
 use crate::weights::Weights;
 
@@ -518,6 +522,9 @@ impl Session {
             inf.min_unknown_points,
             &mut self.clusters,
         );
+        if let Some(rule) = &inf.absorption {
+            fragments::absorb(&mut seg, &fr.pts, &fr.idx, rule);
+        }
         let t_end = Instant::now();
 
         let embeddings = self.keep_embeddings.then(|| {
@@ -680,51 +687,5 @@ fn add_unknown_instances(
             seg.instance_ids[input_index[i as usize] as usize] = instance.id;
         }
         seg.instances.push(instance);
-    }
-}
-
-fn centroid_and_height(pts: &[[f32; 3]], members: &[u32]) -> ([f32; 3], f32, f32) {
-    let n = members.len() as f64;
-    let mut c = [0f64; 3];
-    let (mut zmin, mut zmax) = (f32::INFINITY, f32::NEG_INFINITY);
-    for p in members.iter().map(|&i| pts[i as usize]) {
-        for k in 0..3 {
-            c[k] += p[k] as f64;
-        }
-        zmin = zmin.min(p[2]);
-        zmax = zmax.max(p[2]);
-    }
-    (c.map(|v| (v / n) as f32), zmin, zmax)
-}
-
-/// A box around points, aligned with the principal axis of their horizontal spread; `spread`
-/// is their [`centroid_and_height`].
-fn fit_box(pts: &[[f32; 3]], members: &[u32], spread: ([f32; 3], f32, f32)) -> Box3 {
-    let (c, zmin, zmax) = spread;
-    let (mut sxx, mut syy, mut sxy) = (0f64, 0f64, 0f64);
-    for p in members.iter().map(|&i| pts[i as usize]) {
-        let (dx, dy) = ((p[0] - c[0]) as f64, (p[1] - c[1]) as f64);
-        sxx += dx * dx;
-        syy += dy * dy;
-        sxy += dx * dy;
-    }
-    let yaw = 0.5 * (2.0 * sxy).atan2(sxx - syy);
-    let (s, co) = (yaw.sin() as f32, yaw.cos() as f32);
-    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-    for p in members.iter().map(|&i| pts[i as usize]) {
-        let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
-        let (a, b) = (dx * co + dy * s, -dx * s + dy * co);
-        lo = [lo[0].min(a), lo[1].min(b)];
-        hi = [hi[0].max(a), hi[1].max(b)];
-    }
-    let (ma, mb) = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]));
-    Box3 {
-        center: [
-            c[0] + ma * co - mb * s,
-            c[1] + ma * s + mb * co,
-            0.5 * (zmin + zmax),
-        ],
-        size: [hi[0] - lo[0], hi[1] - lo[1], zmax - zmin],
-        yaw: yaw as f32,
     }
 }

@@ -24,7 +24,8 @@
 //! The modules follow the data flow: [`sweep`] (history and ego-motion) → [`bev`] (reversed
 //! trilinear voxelization) → [`network`] (backbone, detection head, embedding head) →
 //! [`decode`] (anchors, NMS, prototypes, point embeddings) → [`associate`] (eq. 1 against the
-//! prototypes and U) → [`cluster`] (DBSCAN over eq. 2) → [`result`]. [`config`] holds the one
+//! prototypes and U) → [`cluster`] (DBSCAN over eq. 2) → [`fragments`] (known things that are parts of unknown
+//! objects join them) → [`result`]. [`config`] holds the one
 //! model description, which [`weights`] stores inside the safetensors file; [`engine`] runs the
 //! stages in order.
 //!
@@ -51,6 +52,7 @@ pub mod associate;
 pub mod ground;
 
 pub mod cluster;
+pub mod fragments;
 
 pub mod result;
 

@@ -41,7 +41,7 @@ pub struct Timings {
     pub decode_ms: f64,
     /// Closed-set association of points to prototypes.
     pub associate_ms: f64,
-    /// DBSCAN of the unknown points and the instance list.
+    /// DBSCAN of the unknown points, the instance list and the fragment absorption.
     pub cluster_ms: f64,
     pub total_ms: f64,
 }
@@ -66,5 +66,52 @@ pub struct Segmentation {
 impl Segmentation {
     pub fn num_points(&self) -> usize {
         self.class_ids.len()
+    }
+}
+
+/// The centroid of `members` (indices into `pts`), and their lowest and highest z.
+pub(crate) fn centroid_and_height(pts: &[[f32; 3]], members: &[u32]) -> ([f32; 3], f32, f32) {
+    let n = members.len() as f64;
+    let mut c = [0f64; 3];
+    let (mut zmin, mut zmax) = (f32::INFINITY, f32::NEG_INFINITY);
+    for p in members.iter().map(|&i| pts[i as usize]) {
+        for k in 0..3 {
+            c[k] += p[k] as f64;
+        }
+        zmin = zmin.min(p[2]);
+        zmax = zmax.max(p[2]);
+    }
+    (c.map(|v| (v / n) as f32), zmin, zmax)
+}
+
+/// A box around points, aligned with the principal axis of their horizontal spread; `spread`
+/// is their [`centroid_and_height`].
+pub(crate) fn fit_box(pts: &[[f32; 3]], members: &[u32], spread: ([f32; 3], f32, f32)) -> Box3 {
+    let (c, zmin, zmax) = spread;
+    let (mut sxx, mut syy, mut sxy) = (0f64, 0f64, 0f64);
+    for p in members.iter().map(|&i| pts[i as usize]) {
+        let (dx, dy) = ((p[0] - c[0]) as f64, (p[1] - c[1]) as f64);
+        sxx += dx * dx;
+        syy += dy * dy;
+        sxy += dx * dy;
+    }
+    let yaw = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let (s, co) = (yaw.sin() as f32, yaw.cos() as f32);
+    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+    for p in members.iter().map(|&i| pts[i as usize]) {
+        let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+        let (a, b) = (dx * co + dy * s, -dx * s + dy * co);
+        lo = [lo[0].min(a), lo[1].min(b)];
+        hi = [hi[0].max(a), hi[1].max(b)];
+    }
+    let (ma, mb) = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]));
+    Box3 {
+        center: [
+            c[0] + ma * co - mb * s,
+            c[1] + ma * s + mb * co,
+            0.5 * (zmin + zmax),
+        ],
+        size: [hi[0] - lo[0], hi[1] - lo[1], zmax - zmin],
+        yaw: yaw as f32,
     }
 }

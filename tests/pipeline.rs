@@ -294,3 +294,76 @@ fn folding_batch_norm_changes_nothing_but_speed() {
         assert!(d <= 1e-4 * m.max(1.0), "folded differs by {d} (scale {m})");
     }
 }
+
+#[test]
+fn fragment_absorption_moves_things_into_the_unknown_instance_they_touch() {
+    let shipped =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/osis-default.safetensors");
+    let m = Arc::new(Model::load(shipped).unwrap());
+    let cloud = io::read_sweep(real("kitti_000008.bin")).unwrap();
+    let segment = |absorption| {
+        let mut s = Session::new(m.clone());
+        let mut inf = m.config().inference.clone();
+        inf.absorption = absorption;
+        s.set_inference(inf).unwrap();
+        s.push_sweep(&cloud.data, cloud.stride, 0, None).unwrap();
+        s.segment().unwrap()
+    };
+    let base = segment(None);
+    let things: Vec<_> = base.instances.iter().filter(|i| !i.is_unknown).collect();
+    let largest = base
+        .instances
+        .iter()
+        .filter(|i| i.is_unknown)
+        .max_by_key(|i| (i.num_points, std::cmp::Reverse(i.id)))
+        .expect("the sweep has unknown instances");
+    assert!(!things.is_empty(), "the sweep has known things");
+    // A gap wider than the region and no ratio: every thing joins the largest unknown instance.
+    let all = segment(Some(osis::config::Absorption {
+        min_ratio: 0.0,
+        min_contact: 0.0,
+        max_gap: 1000.0,
+    }));
+    assert!(all.instances.iter().all(|i| i.is_unknown));
+    assert_eq!(
+        all.instances.len(),
+        base.instances.len() - things.len(),
+        "the unknown instances stay"
+    );
+    let joined: u32 = things.iter().map(|i| i.num_points).sum();
+    let grown = all
+        .instances
+        .iter()
+        .max_by_key(|i| i.num_points)
+        .expect("unknown instances");
+    assert_eq!(grown.num_points, largest.num_points + joined);
+    assert_eq!(
+        grown.score, largest.score,
+        "the score is the clustered points'"
+    );
+    let num_things = m.config().num_things() as i32;
+    for (p, (&b, &a)) in base.class_ids.iter().zip(&all.class_ids).enumerate() {
+        if (0..num_things).contains(&b) {
+            assert_eq!(a, CLASS_UNKNOWN, "point {p}");
+            assert_eq!(all.instance_ids[p], grown.id, "point {p}");
+        } else {
+            assert_eq!(a, b, "point {p}: only thing points change");
+        }
+    }
+    // The ids agree with the list, numbered from 1.
+    for (k, inst) in all.instances.iter().enumerate() {
+        assert_eq!(inst.id, k as u32 + 1);
+        let n = all.instance_ids.iter().filter(|&&i| i == inst.id).count();
+        assert_eq!(n, inst.num_points as usize);
+    }
+    // A ratio no instance meets: nothing changes.
+    let none = segment(Some(osis::config::Absorption {
+        min_ratio: 1e6,
+        min_contact: 0.0,
+        max_gap: 1000.0,
+    }));
+    assert_eq!(
+        (none.class_ids, none.instance_ids, none.instances),
+        (base.class_ids, base.instance_ids, base.instances)
+    );
+}

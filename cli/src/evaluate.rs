@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use osis::config::GroundGate;
+use osis::config::{Absorption, GroundGate};
 use osis::dataset::Dataset;
 use osis::Model;
 use osis_eval::{evaluate, predict, Method, Overrides};
@@ -47,10 +47,64 @@ pub struct PredictArgs {
     /// Override the box gate: a point competes only with those of its nearest thing anchors
     /// whose BEV box, grown by this margin (m), holds it; `off` for none, as in the paper
     /// (methods that use the model).
-    #[arg(long, value_parser = parse_metres)]
-    box_margin: Option<Metres>,
+    #[arg(long, value_parser = parse_or_off)]
+    box_margin: Option<OrOff>,
     #[command(flatten)]
     ground: GroundArgs,
+    #[command(flatten)]
+    absorb: AbsorbArgs,
+}
+
+/// The fragment absorption's options, shared by `predict` and `tune`.
+#[derive(clap::Args)]
+struct AbsorbArgs {
+    /// Override the fragment absorption: a known-thing instance within --absorb-gap of an
+    /// unknown instance that has at least this many times its points joins it; `off` for
+    /// none, as in the paper (methods that use the model).
+    #[arg(long, value_parser = parse_or_off)]
+    absorb_ratio: Option<OrOff>,
+    /// Override the fragment absorption's gap (m, 3D): how close to the unknown instance a
+    /// point of the thing must come to touch it (default: the model's; needed where the
+    /// model has none).
+    #[arg(long)]
+    absorb_gap: Option<f32>,
+    /// Override the fragment absorption's contact: the share of the thing's points (0–1)
+    /// that must touch the unknown instance (default: the model's, or 0).
+    #[arg(long)]
+    absorb_contact: Option<f32>,
+}
+
+impl AbsorbArgs {
+    /// The absorption these options set over `model`'s, if they set one (Some(None): off).
+    fn absorption(&self, model: Option<&Model>) -> osis::Result<Option<Option<Absorption>>> {
+        let own = model.and_then(|m| m.config().inference.absorption);
+        let bad = |m: &str| Err(osis::Error::InvalidArgument(m.into()));
+        match (self.absorb_ratio, self.absorb_gap, self.absorb_contact) {
+            (None, None, None) => Ok(None),
+            (Some(OrOff(None)), None, None) => Ok(Some(None)),
+            (Some(OrOff(None)), _, _) => {
+                bad("--absorb-gap or --absorb-contact with --absorb-ratio off")
+            }
+            (ratio, gap, contact) => {
+                let min_ratio = match (ratio, own) {
+                    (Some(OrOff(Some(r))), _) => r,
+                    (_, Some(a)) => a.min_ratio,
+                    _ => return bad("the model has no fragment absorption: give --absorb-ratio"),
+                };
+                let max_gap = match (gap, own) {
+                    (Some(g), _) => g,
+                    (_, Some(a)) => a.max_gap,
+                    _ => return bad("the model has no fragment absorption: give --absorb-gap"),
+                };
+                let min_contact = contact.or(own.map(|a| a.min_contact)).unwrap_or(0.0);
+                Ok(Some(Some(Absorption {
+                    min_ratio,
+                    min_contact,
+                    max_gap,
+                })))
+            }
+        }
+    }
 }
 
 /// The ground gate's options, shared by `predict` and `tune`.
@@ -61,8 +115,8 @@ struct GroundArgs {
     /// 2 m ground cell competes
     /// again without the ground classes; `off` for none, as in the paper (methods that use the
     /// model).
-    #[arg(long, value_parser = parse_metres)]
-    ground_height: Option<Metres>,
+    #[arg(long, value_parser = parse_or_off)]
+    ground_height: Option<OrOff>,
     /// The ground gate's stuff classes, comma-separated (default: the model's gate's; needed
     /// where the model has none).
     #[arg(long, value_delimiter = ',')]
@@ -71,19 +125,19 @@ struct GroundArgs {
     /// but that lies less than this height (m) above the ground gate's floor of its 2 m
     /// ground cell competes again without the things; `off` for none (methods that use the
     /// model).
-    #[arg(long, value_parser = parse_metres)]
-    thing_clearance: Option<Metres>,
+    #[arg(long, value_parser = parse_or_off)]
+    thing_clearance: Option<OrOff>,
     /// Override the ground gate's unknown clearance: a point the association puts on U but
     /// that lies less than this height (m) above the ground gate's floor of its 2 m ground
     /// cell competes again without U and the things; `off` for none (methods that use the
     /// model).
-    #[arg(long, value_parser = parse_metres)]
-    unknown_clearance: Option<Metres>,
+    #[arg(long, value_parser = parse_or_off)]
+    unknown_clearance: Option<OrOff>,
     /// Override the ground removal: unknown points less than this height (m) above the floor
     /// (the second-lowest point) of their 2 m square are not clustered, and only join a cluster as border points;
     /// `off` for none, as in the paper (methods that use the model).
-    #[arg(long, value_parser = parse_metres)]
-    ground_removal: Option<Metres>,
+    #[arg(long, value_parser = parse_or_off)]
+    ground_removal: Option<OrOff>,
 }
 
 impl GroundArgs {
@@ -95,19 +149,19 @@ impl GroundArgs {
         let clearances = (self.thing_clearance, self.unknown_clearance);
         match (self.ground_height, &self.ground_classes, clearances) {
             (None, None, (None, None)) => Ok(None),
-            (Some(Metres(None)), None, (None, None)) => Ok(Some(None)),
-            (Some(Metres(None)), _, _) => {
+            (Some(OrOff(None)), None, (None, None)) => Ok(Some(None)),
+            (Some(OrOff(None)), _, _) => {
                 bad("--ground-classes or a clearance with --ground-height off")
             }
             (h, classes, (thing, unknown)) => {
                 let max_height = match (h, &own) {
-                    (Some(Metres(Some(h))), _) => h,
+                    (Some(OrOff(Some(h))), _) => h,
                     (_, Some(g)) => g.max_height,
                     _ => return bad(none),
                 };
                 // A clearance given, or the model's.
-                let clearance = |given: Option<Metres>, of: fn(&GroundGate) -> Option<f32>| {
-                    given.map_or_else(|| own.as_ref().and_then(of), |Metres(c)| c)
+                let clearance = |given: Option<OrOff>, of: fn(&GroundGate) -> Option<f32>| {
+                    given.map_or_else(|| own.as_ref().and_then(of), |OrOff(c)| c)
                 };
                 let thing_clearance = clearance(thing, |g| g.thing_clearance);
                 let unknown_clearance = clearance(unknown, |g| g.unknown_clearance);
@@ -127,18 +181,18 @@ impl GroundArgs {
     }
 }
 
-/// A length on the command line: metres, or `off` (its range is checked with the rest of the
-/// inference settings).
+/// A length (m) or ratio on the command line, or `off` (its range is checked with the rest of
+/// the inference settings).
 #[derive(Clone, Copy, Debug)]
-struct Metres(Option<f32>);
+struct OrOff(Option<f32>);
 
-fn parse_metres(s: &str) -> Result<Metres, String> {
+fn parse_or_off(s: &str) -> Result<OrOff, String> {
     if s == "off" {
-        return Ok(Metres(None));
+        return Ok(OrOff(None));
     }
     s.parse::<f32>()
-        .map(|m| Metres(Some(m)))
-        .map_err(|_| format!("expected metres or `off`, got {s:?}"))
+        .map(|m| OrOff(Some(m)))
+        .map_err(|_| format!("expected a number or `off`, got {s:?}"))
 }
 
 #[derive(clap::Args)]
@@ -179,6 +233,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         thing_box_margin: args.box_margin.map(|m| m.0),
         ground_gate: args.ground.gate(model.as_deref())?,
         ground_removal: args.ground.ground_removal.map(|m| m.0),
+        absorption: args.absorb.absorption(model.as_deref())?,
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
     println!(
@@ -237,12 +292,16 @@ pub struct TuneArgs {
     k_nearest: Option<usize>,
     /// The box gate (as for `osis predict`), while tuning and in the tuned weights' config
     /// (default: the weights' own).
-    #[arg(long, value_parser = parse_metres)]
-    box_margin: Option<Metres>,
+    #[arg(long, value_parser = parse_or_off)]
+    box_margin: Option<OrOff>,
     /// The ground gate (as for `osis predict`), while tuning and in the tuned weights' config
     /// (default: the weights' own).
     #[command(flatten)]
     ground: GroundArgs,
+    /// The fragment absorption (as for `osis predict`), while tuning and in the tuned weights'
+    /// config (default: the weights' own).
+    #[command(flatten)]
+    absorb: AbsorbArgs,
     /// Then refine the per-class picks jointly: move one class's τ at a time over the grid
     /// while the sum over the splits of UQ + known-thing PQ + stuff PQ rises (a false
     /// detection on an unknown object costs UQ, which a class's own PQ does not see). One
@@ -265,6 +324,7 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         thing_box_margin: args.box_margin.map(|m| m.0),
         ground_gate: args.ground.gate(Some(&model))?,
         ground_removal: args.ground.ground_removal.map(|m| m.0),
+        absorption: args.absorb.absorption(Some(&model))?,
         ..Overrides::default()
     };
     let report = osis_eval::tune::tune_thresholds(
@@ -355,6 +415,13 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     match report.ground_removal {
         Some(h) => println!("ground removal: unknown points less than {h} m above the ground"),
         None => println!("ground removal: off"),
+    }
+    match report.absorption {
+        Some(a) => println!(
+            "fragment absorption: a thing joins an unknown instance with {}× its points that {} of its points come within {} m of",
+            a.min_ratio, a.min_contact, a.max_gap
+        ),
+        None => println!("fragment absorption: off"),
     }
     weights.config.inference = fixed.apply(weights.config.inference.clone());
     weights.config.inference.class_score_thresholds = report.picked.clone();

@@ -279,4 +279,51 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
         assert_eq!(pq[at][c].as_f64().unwrap(), best, "{first:?}");
         assert!([0.0, 0.5, 1.0].contains(&b), "{last:?}");
     }
+
+    // The fragment absorption goes into the tuned config and the record; on a model without
+    // one of its own a ratio needs a gap, and a gap needs a ratio that is not off.
+    let run = tune(
+        "0,1",
+        &[
+            "--absorb-ratio",
+            "0.05",
+            "--absorb-gap",
+            "0.3",
+            "--absorb-contact",
+            "0.1",
+        ],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let t = osis::Weights::from_file(&tuned).unwrap();
+    let want = osis::config::Absorption {
+        min_ratio: 0.05,
+        min_contact: 0.1,
+        max_gap: 0.3,
+    };
+    assert_eq!(t.config.inference.absorption, Some(want));
+    let record: serde_json::Value = serde_json::from_str(&t.metadata["osis.tuning"]).unwrap();
+    assert_eq!(
+        record["report"]["absorption"],
+        serde_json::json!({ "min_ratio": 0.05, "min_contact": 0.1, "max_gap": 0.3 })
+    );
+    for (args, says) in [
+        (&["--absorb-ratio", "0.05"][..], "give --absorb-gap"),
+        (
+            &["--absorb-ratio", "off", "--absorb-gap", "0.3"][..],
+            "with --absorb-ratio off",
+        ),
+        (
+            &["--absorb-ratio", "0.05", "--absorb-gap", "0"][..],
+            "max_gap",
+        ),
+    ] {
+        let bad = tune("0,1", args);
+        assert!(!bad.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
 }

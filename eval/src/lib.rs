@@ -8,7 +8,7 @@ pub mod tune;
 use std::path::Path;
 use std::sync::Arc;
 
-use osis::config::{GroundGate, InferenceConfig};
+use osis::config::{Absorption, GroundGate, InferenceConfig};
 use osis::dataset::{Dataset, Group};
 use osis::ground::{Floor, GroundGrid};
 use osis::io::{pack_label, write_labels};
@@ -258,6 +258,8 @@ pub struct Overrides {
     pub ground_gate: Option<Option<GroundGate>>,
     /// The ground removal's height (Some(None): none).
     pub ground_removal: Option<Option<f32>>,
+    /// The fragment absorption (Some(None): none).
+    pub absorption: Option<Option<Absorption>>,
 }
 
 impl Overrides {
@@ -289,6 +291,9 @@ impl Overrides {
         }
         if let Some(h) = self.ground_removal {
             inf.ground_removal = h;
+        }
+        if let Some(a) = self.absorption {
+            inf.absorption = a;
         }
         inf
     }
@@ -560,6 +565,11 @@ mod tests {
                 unknown_clearance: None,
             })),
             ground_removal: Some(Some(0.25)),
+            absorption: Some(Some(Absorption {
+                min_ratio: 0.05,
+                min_contact: 0.1,
+                max_gap: 0.3,
+            })),
             class_score_thresholds: None,
         };
         let inf = o.apply(base.clone());
@@ -573,6 +583,7 @@ mod tests {
         assert_eq!(per_class.thresholds(3), [0.5, 0.6, 0.1]);
         assert_eq!(inf.ground_gate.as_ref().map(|g| g.max_height), Some(0.1));
         assert_eq!(inf.ground_removal, Some(0.25));
+        assert_eq!(inf.absorption, o.absorption.unwrap());
         assert_eq!(
             (
                 inf.score_threshold,
@@ -600,6 +611,11 @@ mod tests {
             ..Overrides::default()
         };
         assert_eq!(off.apply(inf.clone()).ground_removal, None);
+        let off = Overrides {
+            absorption: Some(None),
+            ..Overrides::default()
+        };
+        assert_eq!(off.apply(inf.clone()).absorption, None);
         // One τ for all replaces the per-class ones; the rest stays.
         assert!(inf.class_score_thresholds.is_empty());
         assert_eq!(inf.beta, base.beta);

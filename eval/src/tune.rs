@@ -11,7 +11,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use osis::config::{ClassKind, GroundGate};
+use osis::config::{Absorption, ClassKind, GroundGate};
 use osis::dataset::Dataset;
 use osis::{Error, Model, Result};
 use serde::Serialize;
@@ -46,6 +46,9 @@ pub struct TuneReport {
     /// The ground removal's height while tuning (None: none).
     #[serde(serialize_with = "shortest_opt")]
     pub ground_removal: Option<f32>,
+    /// The fragment absorption while tuning (None: none).
+    #[serde(serialize_with = "shortest_absorption")]
+    pub absorption: Option<Absorption>,
     /// The joint refinement's path, if it ran: the per-class picks first, then every move it
     /// kept. `picked` is its last τ.
     pub joint: Option<Vec<JointStep>>,
@@ -102,6 +105,20 @@ fn shortest_gate<S: serde::Serializer>(
             })
         })
         .serialize(s)
+}
+
+fn shortest_absorption<S: serde::Serializer>(
+    a: &Option<Absorption>,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    a.map(|a| {
+        serde_json::json!({
+            "min_ratio": short(a.min_ratio),
+            "min_contact": short(a.min_contact),
+            "max_gap": short(a.max_gap),
+        })
+    })
+    .serialize(s)
 }
 
 /// The OSIS method's predictions of `ds` under `overrides`, written to `out`, and their scores.
@@ -253,6 +270,7 @@ pub fn tune_thresholds(
         thing_box_margin: tuned.thing_box_margin,
         ground_gate: tuned.ground_gate.clone(),
         ground_removal: tuned.ground_removal,
+        absorption: tuned.absorption,
         joint,
     })
 }

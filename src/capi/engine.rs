@@ -6,7 +6,7 @@ use std::sync::Arc;
 use super::result::osis_result;
 use super::{boundary, boundary_value, fail, null_arg, set_last_error};
 use super::{OSIS_ERR_POISONED, OSIS_OK};
-use crate::config::{GroundGate, InferenceConfig};
+use crate::config::{Absorption, GroundGate, InferenceConfig};
 use crate::engine::{Model, Session};
 use crate::error::Error;
 
@@ -63,10 +63,25 @@ pub struct osis_options {
     /// The same for U (not in the paper): a point the association puts on U but that lies
     /// less than this height (m, ≥ 0) above the ground gate's floor competes again without U
     /// and the things, and goes to a stuff class. 0: none. Negative: the model's setting.
-    /// Refused on a model without a ground gate. The last field so far: a struct from an older
-    /// header, which ends before a field, is still accepted (the fields it lacks take their
-    /// defaults).
+    /// Refused on a model without a ground gate.
     pub unknown_clearance: f64,
+    /// The fragment absorption (not in the paper): a known-thing instance with a point within
+    /// `absorb_gap` of a point of an unknown instance that has at least this many times its
+    /// points (≥ 0) joins it, as a fragment of an unknown object. `INFINITY`: none, as in the
+    /// paper. Negative: the model's setting. On a model without an absorption of its own, give
+    /// `absorb_gap` too.
+    pub absorb_ratio: f64,
+    /// The fragment absorption's gap (m, 3D, > 0): how close to the unknown instance a point
+    /// of the thing must come to touch it. Negative: the model's setting. Refused where there
+    /// is no absorption (the model has none and `absorb_ratio` sets none, or `absorb_ratio` is
+    /// `INFINITY`).
+    pub absorb_gap: f64,
+    /// The fragment absorption's contact: the share of the thing's points (in [0, 1]) that
+    /// must touch the unknown instance. Negative: the model's setting (0 where `absorb_ratio`
+    /// sets an absorption on a model without one). Refused where there is no absorption. The
+    /// last field so far: a struct from an older header, which ends before a field, is still
+    /// accepted (the fields it lacks take their defaults).
+    pub absorb_contact: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -122,6 +137,9 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     ground_removal: -1.0,
     thing_clearance: -1.0,
     unknown_clearance: -1.0,
+    absorb_ratio: -1.0,
+    absorb_gap: -1.0,
+    absorb_contact: -1.0,
 };
 
 /// Size of the options struct before `thing_box_margin` (the one with `threads` last).
@@ -139,6 +157,9 @@ const OPTIONS_V0_5_SIZE: usize = std::mem::offset_of!(osis_options, thing_cleara
 /// Size of the options struct before `unknown_clearance` (the one with `thing_clearance` last).
 #[cfg(test)]
 const OPTIONS_V0_6_SIZE: usize = std::mem::offset_of!(osis_options, unknown_clearance);
+/// Size of the options struct before `absorb_ratio` (the one with `unknown_clearance` last).
+#[cfg(test)]
+const OPTIONS_V0_7_SIZE: usize = std::mem::offset_of!(osis_options, absorb_ratio);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -266,6 +287,46 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
                 )))
             }
             None => {}
+        }
+    }
+    // The absorption: a ratio (with the model's gap and contact or ones given), none (∞), or
+    // the model's (negative); a gap or contact given needs an absorption to apply to.
+    let given = |v: f64| v.is_nan() || v >= 0.0;
+    let (ratio, gap, contact) = (o.absorb_ratio, o.absorb_gap, o.absorb_contact);
+    if ratio == f64::INFINITY {
+        inf.absorption = None;
+    } else if given(ratio) {
+        match (&mut inf.absorption, given(gap)) {
+            (Some(a), _) => a.min_ratio = ratio as f32,
+            (None, true) => {
+                inf.absorption = Some(Absorption {
+                    min_ratio: ratio as f32,
+                    min_contact: 0.0,
+                    max_gap: gap as f32,
+                })
+            }
+            (None, false) => {
+                return Err(Error::InvalidArgument(format!(
+                    "options.absorb_ratio is {ratio}, but the model has no fragment absorption: give absorb_gap too"
+                )))
+            }
+        }
+    }
+    type Part = fn(&mut Absorption) -> &mut f32;
+    let parts: [(f64, &str, Part); 2] = [
+        (gap, "absorb_gap", |a| &mut a.max_gap),
+        (contact, "absorb_contact", |a| &mut a.min_contact),
+    ];
+    for (v, name, part) in parts {
+        if given(v) {
+            match &mut inf.absorption {
+                Some(a) => *part(a) = v as f32,
+                None => {
+                    return Err(Error::InvalidArgument(format!(
+                        "options.{name} is {v}, but there is no fragment absorption to apply it to (the model has none, or absorb_ratio is INFINITY)"
+                    )))
+                }
+            }
         }
     }
     inf.validate().map_err(|e| {
@@ -802,6 +863,62 @@ mod tests {
             o.struct_size = std::mem::size_of::<osis_options>();
             *field(&mut o) = -1.0;
         }
+        // The absorption: a ratio and a gap, none (∞), or the model's (negative); a ratio on
+        // a model without one needs a gap, and a gap needs an absorption; bad values refused
+        // by name; the struct before the fields keeps the model's.
+        let mut own = cfg.clone();
+        own.inference.absorption = Some(Absorption {
+            min_ratio: 0.3,
+            min_contact: 0.1,
+            max_gap: 0.3,
+        });
+        let with = Model::from_weights(&crate::weights::Weights::random(&own, 1).unwrap()).unwrap();
+        let absorption =
+            |m: &Model, o: &osis_options| apply_options(m, o).unwrap().inference.absorption;
+        let a = |min_ratio, min_contact, max_gap| {
+            Some(Absorption {
+                min_ratio,
+                min_contact,
+                max_gap,
+            })
+        };
+        assert_eq!(absorption(&with, &o), a(0.3, 0.1, 0.3));
+        assert_eq!(absorption(&plain, &o), None);
+        o.absorb_ratio = 0.5;
+        assert_eq!(absorption(&with, &o), a(0.5, 0.1, 0.3));
+        assert!(refused(&plain, &o, "give absorb_gap too"));
+        o.absorb_gap = 0.2;
+        assert_eq!(absorption(&with, &o), a(0.5, 0.1, 0.2));
+        assert_eq!(absorption(&plain, &o), a(0.5, 0.0, 0.2));
+        o.absorb_contact = 0.25;
+        assert_eq!(absorption(&with, &o), a(0.5, 0.25, 0.2));
+        assert_eq!(absorption(&plain, &o), a(0.5, 0.25, 0.2));
+        o.absorb_ratio = -1.0;
+        assert_eq!(absorption(&with, &o), a(0.3, 0.25, 0.2));
+        assert!(refused(&plain, &o, "absorb_gap is 0.2"));
+        o.absorb_gap = -1.0;
+        assert!(refused(&plain, &o, "absorb_contact is 0.25"));
+        o.absorb_ratio = f64::INFINITY;
+        assert!(refused(&with, &o, "absorb_contact is 0.25"));
+        o.absorb_contact = -1.0;
+        assert_eq!(absorption(&with, &o), None);
+        for (ratio, gap, contact, want) in [
+            (f64::NAN, -1.0, -1.0, "min_ratio"),
+            (1e300, -1.0, -1.0, "min_ratio"),
+            (0.5, 0.0, -1.0, "max_gap"),
+            (0.5, f64::NAN, -1.0, "max_gap"),
+            (0.5, f64::INFINITY, -1.0, "max_gap"),
+            (0.5, -1.0, 1.5, "min_contact"),
+            (0.5, -1.0, f64::NAN, "min_contact"),
+        ] {
+            (o.absorb_ratio, o.absorb_gap, o.absorb_contact) = (ratio, gap, contact);
+            assert!(refused(&with, &o, want), "{ratio} {gap} {contact}");
+        }
+        o.absorb_ratio = 0.0;
+        o.struct_size = OPTIONS_V0_7_SIZE;
+        assert_eq!(absorption(&with, &o), a(0.3, 0.1, 0.3));
+        o.struct_size = std::mem::size_of::<osis_options>();
+        (o.absorb_ratio, o.absorb_gap, o.absorb_contact) = (-1.0, -1.0, -1.0);
         // An older caller's struct ends before `threads`: accepted, threads left at the default.
         o.struct_size = OPTIONS_V0_1_SIZE;
         let got = apply_options(&m, &o).unwrap();

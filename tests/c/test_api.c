@@ -183,6 +183,14 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.ground_removal = INFINITY; /* a height, or 0 for none */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_removal");
     osis_options_default(&o);
+    o.absorb_ratio = 0.3; /* this model has no fragment absorption: a ratio needs a gap */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "absorb_gap");
+    o.absorb_gap = 0.0; /* a gap must be > 0 */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "max_gap");
+    o.absorb_gap = 0.3;
+    CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
+    osis_free(e2);
+    osis_options_default(&o);
     o.k_nearest = 2;
     o.thing_box_margin = INFINITY; /* no box gate, as in the paper */
     o.ground_height = INFINITY;    /* no ground gate */

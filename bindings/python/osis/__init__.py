@@ -61,6 +61,9 @@ class _Options(ctypes.Structure):
         ("ground_removal", ctypes.c_double),
         ("thing_clearance", ctypes.c_double),
         ("unknown_clearance", ctypes.c_double),
+        ("absorb_ratio", ctypes.c_double),
+        ("absorb_gap", ctypes.c_double),
+        ("absorb_contact", ctypes.c_double),
     ]
 
 

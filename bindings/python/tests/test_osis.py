@@ -89,6 +89,18 @@ def test_bad_input_raises_with_code_and_engine_survives():
         osis.Engine(WEIGHTS, unknown_clearance=0.02)
     assert "unknown_clearance" in e.value.message
     osis.Engine(WEIGHTS, unknown_clearance=0.0)
+    # The fragment absorption: a tiny model has none, so a ratio needs a gap; off is accepted.
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, absorb_ratio=0.3)
+    assert "absorb_gap" in e.value.message
+    osis.Engine(WEIGHTS, absorb_ratio=0.3, absorb_gap=0.3)
+    osis.Engine(WEIGHTS, absorb_ratio=float("inf"))
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, absorb_ratio=0.3, absorb_gap=0.0)
+    assert "max_gap" in e.value.message
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, absorb_contact=0.1)
+    assert "absorb_contact" in e.value.message
     with pytest.raises(osis.OsisError) as e:
         osis.Model(data=b"not a weights file at all")
     assert e.value.name == "OSIS_ERR_BAD_WEIGHTS"
@@ -98,7 +110,7 @@ def test_the_options_struct_is_the_librarys():
     o = osis._default_options()
     assert o.struct_size == osis.ctypes.sizeof(osis._Options)
     assert (o.thing_box_margin, o.ground_height, o.ground_removal, o.thing_clearance,
-            o.unknown_clearance) == (-1.0,) * 5
+            o.unknown_clearance, o.absorb_ratio, o.absorb_gap, o.absorb_contact) == (-1.0,) * 8
 
 
 def test_dbscan_matches_a_numpy_reference():

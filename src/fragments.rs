@@ -1,0 +1,311 @@
+//! Fragment absorption (not in the paper), the last stage: a known-thing instance that is only
+//! part of a larger unknown object joins that object's instance (see
+//! [`crate::config::Absorption`]).
+//!
+//! The closed-set decision is per point: a detection of a known class on part of an unseen
+//! object (a motorbike on a tractor's wheel, a pedestrian on a deer's forequarters) claims the
+//! points of that part, and U the rest, so neither instance matches the object. Seen whole,
+//! such a detection touches an unknown instance bigger than itself, which a real vehicle,
+//! pedestrian or motorbike rarely does.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+use crate::config::Absorption;
+use crate::result::{centroid_and_height, fit_box, Segmentation, CLASS_UNKNOWN};
+
+/// Apply `rule` to `seg`: every known-thing instance joins the largest unknown instance that
+/// has at least `min_ratio` times its points and within `max_gap` of which lie at least
+/// `min_contact` of its points. Its points become unknown points of that instance, whose box
+/// and centroid are fitted again and whose score (the mean U probability of its clustered
+/// points) is kept; the instances are then numbered again from 1 in their order. Every
+/// decision is taken on the instances as they came in, so none depends on another. Returns
+/// how many things joined.
+///
+/// `pts` are the region's points and `input_index[i]` the input index of `pts[i]`; `seg`
+/// labels the input points, and every instance member lies in the region.
+pub fn absorb(
+    seg: &mut Segmentation,
+    pts: &[[f32; 3]],
+    input_index: &[u32],
+    rule: &Absorption,
+) -> usize {
+    let n = seg.instances.len();
+    if !seg.instances.iter().any(|i| i.is_unknown) || seg.instances.iter().all(|i| i.is_unknown) {
+        return 0;
+    }
+    // Members of each instance (indices into `pts`), and the unknown ones' points.
+    let mut members: Vec<Vec<u32>> = vec![Vec::new(); n];
+    for (i, &o) in input_index.iter().enumerate() {
+        let id = seg.instance_ids[o as usize];
+        if id != 0 {
+            members[id as usize - 1].push(i as u32);
+        }
+    }
+    let (mut cloud, mut owner) = (Vec::new(), Vec::new());
+    for (k, inst) in seg.instances.iter().enumerate() {
+        if inst.is_unknown {
+            cloud.extend(members[k].iter().map(|&i| pts[i as usize]));
+            owner.extend(std::iter::repeat_n(k as u32, members[k].len()));
+        }
+    }
+    let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&cloud)
+        .expect("fewer than 2^32 points build a tree");
+    let gap2 = rule.max_gap * rule.max_gap;
+    let sizes: Vec<usize> = members.iter().map(Vec::len).collect();
+    // Per instance: the unknown instance it joins.
+    let joins: Vec<Option<usize>> = (0..n)
+        .into_par_iter()
+        .map(|k| {
+            if seg.instances[k].is_unknown {
+                return None;
+            }
+            // The unknown instances touched, each with how many of the thing's points touch it.
+            let mut touched: Vec<(usize, usize)> = Vec::new();
+            let mut here: Vec<usize> = Vec::new();
+            for &i in &members[k] {
+                let near = tree
+                    .query(&pts[i as usize])
+                    .within::<SquaredEuclidean<f32>>(gap2)
+                    .unsorted()
+                    .without_distances()
+                    .execute();
+                here.clear();
+                here.extend(near.iter().map(|hit| owner[hit.item as usize] as usize));
+                here.sort_unstable();
+                here.dedup();
+                for &u in &here {
+                    match touched.iter_mut().find(|(v, _)| *v == u) {
+                        Some((_, n)) => *n += 1,
+                        None => touched.push((u, 1)),
+                    }
+                }
+            }
+            // In the rule's f32 (0.1 of 10 points is 1 point there, not a hair more).
+            let own = sizes[k] as f32;
+            touched
+                .into_iter()
+                .filter(|&(u, n)| {
+                    sizes[u] as f32 >= rule.min_ratio * own && n as f32 >= rule.min_contact * own
+                })
+                // The largest, the first of equals.
+                .min_by_key(|&(u, _)| (std::cmp::Reverse(sizes[u]), u))
+                .map(|(u, _)| u)
+        })
+        .collect();
+    let absorbed = joins.iter().flatten().count();
+    if absorbed == 0 {
+        return 0;
+    }
+    for (k, u) in joins.iter().enumerate() {
+        if let Some(u) = *u {
+            let moved = std::mem::take(&mut members[k]);
+            for &i in &moved {
+                seg.class_ids[input_index[i as usize] as usize] = CLASS_UNKNOWN;
+            }
+            members[u].extend(moved);
+        }
+    }
+    // The grown instances measured again; the joined ones dropped and the rest renumbered.
+    let mut kept = Vec::with_capacity(n - absorbed);
+    for (k, mut inst) in std::mem::take(&mut seg.instances).into_iter().enumerate() {
+        if joins[k].is_some() {
+            continue;
+        }
+        let m = &members[k];
+        if m.len() != inst.num_points as usize {
+            let spread = centroid_and_height(pts, m);
+            inst.centroid = spread.0;
+            inst.bbox = fit_box(pts, m, spread);
+            inst.num_points = m.len() as u32;
+        }
+        inst.id = kept.len() as u32 + 1;
+        for &i in m {
+            seg.instance_ids[input_index[i as usize] as usize] = inst.id;
+        }
+        kept.push(inst);
+    }
+    seg.instances = kept;
+    absorbed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::result::{Box3, Instance, Timings, CLASS_IGNORED};
+
+    /// A row of `n` points along x from `x0`, 0.1 m apart.
+    fn row(x0: f32, n: usize) -> Vec<[f32; 3]> {
+        (0..n).map(|i| [x0 + 0.1 * i as f32, 0.0, 0.5]).collect()
+    }
+
+    fn instance(id: u32, class_id: i32, num_points: usize) -> Instance {
+        Instance {
+            id,
+            class_id,
+            is_unknown: class_id == CLASS_UNKNOWN,
+            num_points: num_points as u32,
+            score: 0.5 + id as f32 / 10.0,
+            centroid: [0.0; 3],
+            bbox: Box3::default(),
+        }
+    }
+
+    /// Region points: a thing of 10 points (class 1, id 1), then 1 m on an unknown of 6
+    /// points (id 3) and 0.25 m past its end another unknown of `big` points (id 4), and far
+    /// away a thing of 4 points (class 0, id 2). The input has one ignored point first.
+    fn scene(big: usize) -> (Segmentation, Vec<[f32; 3]>, Vec<u32>) {
+        let mut pts = row(0.0, 10); // x 0.0 ..= 0.9
+        pts.extend(row(1.0, 6)); // x 1.0 ..= 1.5
+        pts.extend(row(1.75, big)); // x 1.75 ..
+        pts.extend(row(30.0, 4));
+        let n = pts.len();
+        let input_index: Vec<u32> = (1..=n as u32).collect();
+        let mut class_ids = vec![CLASS_IGNORED];
+        let mut instance_ids = vec![0];
+        for (k, (id, class, count)) in [
+            (1, 1, 10),
+            (3, CLASS_UNKNOWN, 6),
+            (4, CLASS_UNKNOWN, big),
+            (2, 0, 4),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let _ = k;
+            class_ids.extend(std::iter::repeat_n(class, count));
+            instance_ids.extend(std::iter::repeat_n(id, count));
+        }
+        let seg = Segmentation {
+            class_ids,
+            instance_ids,
+            instances: vec![
+                instance(1, 1, 10),
+                instance(2, 0, 4),
+                instance(3, CLASS_UNKNOWN, 6),
+                instance(4, CLASS_UNKNOWN, big),
+            ],
+            timings: Timings::default(),
+            num_anchors: 2,
+            num_prototypes: 2,
+            embeddings: None,
+        };
+        (seg, pts, input_index)
+    }
+
+    #[test]
+    fn a_thing_touching_a_big_enough_unknown_instance_joins_it() {
+        let (mut seg, pts, idx) = scene(5);
+        let before = seg.clone();
+        // The first thing touches only the 6-point unknown (0.1 m away): 6 ≥ 0.5 × 10.
+        let rule = Absorption {
+            min_ratio: 0.5,
+            min_contact: 0.0,
+            max_gap: 0.15,
+        };
+        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 1);
+        // Instances numbered again in order: the far thing, the grown unknown, the other.
+        let ids: Vec<(u32, i32, u32)> = seg
+            .instances
+            .iter()
+            .map(|i| (i.id, i.class_id, i.num_points))
+            .collect();
+        assert_eq!(
+            ids,
+            [(1, 0, 4), (2, CLASS_UNKNOWN, 16), (3, CLASS_UNKNOWN, 5)]
+        );
+        // Its points are unknown points of the grown instance; the ignored point is as it was.
+        assert_eq!(
+            seg.class_ids[..17],
+            [[CLASS_IGNORED].as_slice(), &[CLASS_UNKNOWN; 16]].concat()
+        );
+        assert_eq!(seg.instance_ids[..17], [[0].as_slice(), &[2; 16]].concat());
+        assert_eq!(seg.instance_ids[17..], [3, 3, 3, 3, 3, 1, 1, 1, 1]);
+        // Its box now spans the joined points (x 0 ..= 1.5); its score is kept.
+        let grown = &seg.instances[1];
+        assert!((grown.bbox.size[0] - 1.5).abs() < 1e-4, "{:?}", grown.bbox);
+        assert!(
+            (grown.centroid[0] - 0.75).abs() < 1e-4,
+            "{:?}",
+            grown.centroid
+        );
+        assert_eq!(grown.score, before.instances[2].score);
+        // The far thing is untouched.
+        assert_eq!(
+            seg.instances[0],
+            Instance {
+                id: 1,
+                ..before.instances[1].clone()
+            }
+        );
+    }
+
+    #[test]
+    fn a_thing_stays_where_the_unknown_instance_is_too_small_or_too_far() {
+        // 6 < 0.7 × 10: no join.
+        let (mut seg, pts, idx) = scene(5);
+        let before = seg.clone();
+        let rule = Absorption {
+            min_ratio: 0.7,
+            min_contact: 0.0,
+            max_gap: 0.15,
+        };
+        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 0);
+        assert_eq!(seg, before);
+        // A gap under the 0.1 m between them: no join either.
+        let rule = Absorption {
+            min_ratio: 0.5,
+            min_contact: 0.0,
+            max_gap: 0.09,
+        };
+        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 0);
+        assert_eq!(seg, before);
+    }
+
+    #[test]
+    fn a_thing_joins_only_where_enough_of_its_points_touch() {
+        // Of the thing's 10 points, only the last (x 0.9) lies within 0.15 m of the unknown
+        // instance (x 1.0): a contact of 0.1.
+        for (min_contact, joined) in [(0.1, 1), (0.2, 0)] {
+            let (mut seg, pts, idx) = scene(5);
+            let rule = Absorption {
+                min_ratio: 0.5,
+                min_contact,
+                max_gap: 0.15,
+            };
+            assert_eq!(absorb(&mut seg, &pts, &idx, &rule), joined, "{min_contact}");
+        }
+    }
+
+    #[test]
+    fn a_thing_joins_the_largest_unknown_instance_it_touches() {
+        // With a 0.3 m gap the thing reaches only the 6-point instance; with 1.0 m both, and
+        // the 20-point one is the larger: the thing joins it, and the 6-point one stays.
+        let (mut seg, pts, idx) = scene(20);
+        let rule = Absorption {
+            min_ratio: 1.0,
+            min_contact: 0.0,
+            max_gap: 1.0,
+        };
+        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 1);
+        let ids: Vec<(u32, i32, u32)> = seg
+            .instances
+            .iter()
+            .map(|i| (i.id, i.class_id, i.num_points))
+            .collect();
+        assert_eq!(
+            ids,
+            [(1, 0, 4), (2, CLASS_UNKNOWN, 6), (3, CLASS_UNKNOWN, 30)]
+        );
+        assert_eq!(seg.instance_ids[1..11], [3; 10]);
+        // Without an unknown instance nothing can join.
+        let (mut seg, pts, idx) = scene(20);
+        for o in 11..37 {
+            (seg.class_ids[o], seg.instance_ids[o]) = (CLASS_UNKNOWN, 0);
+        }
+        seg.instances.truncate(2);
+        let before = seg.clone();
+        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 0);
+        assert_eq!(seg, before);
+    }
+}
