@@ -16,7 +16,7 @@ use crate::result::{centroid_and_height, fit_box, Segmentation, CLASS_UNKNOWN};
 
 /// Apply `rule` to `seg`: every known-thing instance joins the largest unknown instance that
 /// has at least `min_ratio` times its points and within `max_gap` of which lie at least
-/// `min_contact` of its points. Its points become unknown points of that instance, whose box
+/// `min_contact` of its points (and at least one). Its points become unknown points of that instance, whose box
 /// and centroid are fitted again and whose score (the mean U probability of its clustered
 /// points) is kept; the instances are then numbered again from 1 in their order. Every
 /// decision is taken on the instances as they came in, so none depends on another. Returns
@@ -34,7 +34,7 @@ pub fn absorb(
     if !seg.instances.iter().any(|i| i.is_unknown) || seg.instances.iter().all(|i| i.is_unknown) {
         return 0;
     }
-    // Members of each instance (indices into `pts`), and the unknown ones' points.
+    // Members of each instance (indices into `pts`), and their bounding boxes.
     let mut members: Vec<Vec<u32>> = vec![Vec::new(); n];
     for (i, &o) in input_index.iter().enumerate() {
         let id = seg.instance_ids[o as usize];
@@ -42,55 +42,72 @@ pub fn absorb(
             members[id as usize - 1].push(i as u32);
         }
     }
-    let (mut cloud, mut owner) = (Vec::new(), Vec::new());
-    for (k, inst) in seg.instances.iter().enumerate() {
-        if inst.is_unknown {
-            cloud.extend(members[k].iter().map(|&i| pts[i as usize]));
-            owner.extend(std::iter::repeat_n(k as u32, members[k].len()));
-        }
-    }
-    let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&cloud)
-        .expect("fewer than 2^32 points build a tree");
-    let gap2 = rule.max_gap * rule.max_gap;
+    let bounds: Vec<Bounds> = members.iter().map(|m| Bounds::of(pts, m)).collect();
     let sizes: Vec<usize> = members.iter().map(Vec::len).collect();
-    // Per instance: the unknown instance it joins.
+    let unknown = |k: usize| seg.instances[k].is_unknown;
+    // Per thing: the unknown instances it may join, largest first (the first of equals): big
+    // enough, and with boxes within the gap of each other.
+    let candidates: Vec<Vec<usize>> = (0..n)
+        .map(|k| {
+            if unknown(k) {
+                return Vec::new();
+            }
+            let mut c: Vec<usize> = (0..n)
+                .filter(|&u| {
+                    unknown(u)
+                        && sizes[u] as f32 >= rule.min_ratio * sizes[k] as f32
+                        && bounds[u].grown(rule.max_gap).meets(&bounds[k])
+                })
+                .collect();
+            c.sort_by_key(|&u| (std::cmp::Reverse(sizes[u]), u));
+            c
+        })
+        .collect();
+    // A tree over each candidate's points.
+    let mut wanted = vec![false; n];
+    for &u in candidates.iter().flatten() {
+        wanted[u] = true;
+    }
+    let trees: Vec<Option<ImmutableKdTree<f32, 3>>> = (0..n)
+        .into_par_iter()
+        .map(|u| {
+            wanted[u].then(|| {
+                let cloud: Vec<[f32; 3]> = members[u].iter().map(|&i| pts[i as usize]).collect();
+                ImmutableKdTree::new_from_slice(&cloud)
+                    .expect("fewer than 2^32 points build a tree")
+            })
+        })
+        .collect();
+    let gap2 = rule.max_gap * rule.max_gap;
+    // Per instance: the unknown instance it joins, the first candidate that enough of its
+    // points touch (in the rule's f32: 0.1 of 10 points is 1 point there, not a hair more).
     let joins: Vec<Option<usize>> = (0..n)
         .into_par_iter()
         .map(|k| {
-            if seg.instances[k].is_unknown {
-                return None;
-            }
-            // The unknown instances touched, each with how many of the thing's points touch it.
-            let mut touched: Vec<(usize, usize)> = Vec::new();
-            let mut here: Vec<usize> = Vec::new();
-            for &i in &members[k] {
-                let near = tree
-                    .query(&pts[i as usize])
-                    .within::<SquaredEuclidean<f32>>(gap2)
-                    .unsorted()
-                    .without_distances()
-                    .execute();
-                here.clear();
-                here.extend(near.iter().map(|hit| owner[hit.item as usize] as usize));
-                here.sort_unstable();
-                here.dedup();
-                for &u in &here {
-                    match touched.iter_mut().find(|(v, _)| *v == u) {
-                        Some((_, n)) => *n += 1,
-                        None => touched.push((u, 1)),
+            let need = rule.min_contact * sizes[k] as f32;
+            candidates[k].iter().copied().find(|&u| {
+                let tree = trees[u].as_ref().expect("a candidate has a tree");
+                let reach = bounds[u].grown(rule.max_gap);
+                let mut touching = 0usize;
+                for &i in &members[k] {
+                    let p = &pts[i as usize];
+                    if reach.holds(p)
+                        && tree
+                            .query(p)
+                            .nearest_one::<SquaredEuclidean<f32>>()
+                            .execute()
+                            .distance
+                            <= gap2
+                    {
+                        // At least one point, and enough of them.
+                        touching += 1;
+                        if touching as f32 >= need {
+                            return true;
+                        }
                     }
                 }
-            }
-            // In the rule's f32 (0.1 of 10 points is 1 point there, not a hair more).
-            let own = sizes[k] as f32;
-            touched
-                .into_iter()
-                .filter(|&(u, n)| {
-                    sizes[u] as f32 >= rule.min_ratio * own && n as f32 >= rule.min_contact * own
-                })
-                // The largest, the first of equals.
-                .min_by_key(|&(u, _)| (std::cmp::Reverse(sizes[u]), u))
-                .map(|(u, _)| u)
+                false
+            })
         })
         .collect();
     let absorbed = joins.iter().flatten().count();
@@ -127,6 +144,45 @@ pub fn absorb(
     }
     seg.instances = kept;
     absorbed
+}
+
+/// An axis-aligned 3D box.
+#[derive(Clone, Copy)]
+struct Bounds {
+    lo: [f32; 3],
+    hi: [f32; 3],
+}
+
+impl Bounds {
+    /// The box of `members` (indices into `pts`); empty (lo > hi) for none.
+    fn of(pts: &[[f32; 3]], members: &[u32]) -> Self {
+        let mut b = Self {
+            lo: [f32::INFINITY; 3],
+            hi: [f32::NEG_INFINITY; 3],
+        };
+        for p in members.iter().map(|&i| &pts[i as usize]) {
+            for ((lo, hi), v) in b.lo.iter_mut().zip(&mut b.hi).zip(p) {
+                *lo = lo.min(*v);
+                *hi = hi.max(*v);
+            }
+        }
+        b
+    }
+
+    fn grown(&self, by: f32) -> Self {
+        Self {
+            lo: self.lo.map(|v| v - by),
+            hi: self.hi.map(|v| v + by),
+        }
+    }
+
+    fn meets(&self, o: &Self) -> bool {
+        (0..3).all(|a| self.lo[a] <= o.hi[a] && o.lo[a] <= self.hi[a])
+    }
+
+    fn holds(&self, p: &[f32; 3]) -> bool {
+        (0..3).all(|a| self.lo[a] <= p[a] && p[a] <= self.hi[a])
+    }
 }
 
 #[cfg(test)]
