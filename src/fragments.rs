@@ -16,11 +16,11 @@ use crate::result::{centroid_and_height, fit_box, Segmentation, CLASS_UNKNOWN};
 
 /// Apply `rule` to `seg`: every known-thing instance joins the largest unknown instance that
 /// has at least `min_ratio` times its points and within `max_gap` of which lie at least
-/// `min_contact` of its points (and at least one). Its points become unknown points of that instance, whose box
-/// and centroid are fitted again and whose score (the mean U probability of its clustered
-/// points) is kept; the instances are then numbered again from 1 in their order. Every
-/// decision is taken on the instances as they came in, so none depends on another. Returns
-/// how many things joined.
+/// `min_contact` of its points (and at least one). Its points become unknown points of that
+/// instance, whose box and centroid are fitted again and whose score (the mean U probability
+/// of its clustered points) is kept; the instances are then numbered again from 1 in their
+/// order. Every decision is taken on the instances as they came in, so none depends on
+/// another. Returns how many things joined.
 ///
 /// `pts` are the region's points and `input_index[i]` the input index of `pts[i]`; `seg`
 /// labels the input points, and every instance member lies in the region.
