@@ -219,16 +219,12 @@ mod tests {
         let input_index: Vec<u32> = (1..=n as u32).collect();
         let mut class_ids = vec![CLASS_IGNORED];
         let mut instance_ids = vec![0];
-        for (k, (id, class, count)) in [
+        for (id, class, count) in [
             (1, 1, 10),
             (3, CLASS_UNKNOWN, 6),
             (4, CLASS_UNKNOWN, big),
             (2, 0, 4),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let _ = k;
+        ] {
             class_ids.extend(std::iter::repeat_n(class, count));
             instance_ids.extend(std::iter::repeat_n(id, count));
         }
@@ -249,25 +245,32 @@ mod tests {
         (seg, pts, input_index)
     }
 
+    fn rule(min_ratio: f32, min_contact: f32, max_gap: f32) -> Absorption {
+        Absorption {
+            min_ratio,
+            min_contact,
+            max_gap,
+        }
+    }
+
+    /// Each instance's id, class and number of points, in order.
+    fn listed(seg: &Segmentation) -> Vec<(u32, i32, u32)> {
+        seg.instances
+            .iter()
+            .map(|i| (i.id, i.class_id, i.num_points))
+            .collect()
+    }
+
     #[test]
     fn a_thing_touching_a_big_enough_unknown_instance_joins_it() {
         let (mut seg, pts, idx) = scene(5);
         let before = seg.clone();
         // The first thing touches only the 6-point unknown (0.1 m away): 6 ≥ 0.5 × 10.
-        let rule = Absorption {
-            min_ratio: 0.5,
-            min_contact: 0.0,
-            max_gap: 0.15,
-        };
-        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 1);
+        let r = rule(0.5, 0.0, 0.15);
+        assert_eq!(absorb(&mut seg, &pts, &idx, &r), 1);
         // Instances numbered again in order: the far thing, the grown unknown, the other.
-        let ids: Vec<(u32, i32, u32)> = seg
-            .instances
-            .iter()
-            .map(|i| (i.id, i.class_id, i.num_points))
-            .collect();
         assert_eq!(
-            ids,
+            listed(&seg),
             [(1, 0, 4), (2, CLASS_UNKNOWN, 16), (3, CLASS_UNKNOWN, 5)]
         );
         // Its points are unknown points of the grown instance; the ignored point is as it was.
@@ -301,20 +304,12 @@ mod tests {
         // 6 < 0.7 × 10: no join.
         let (mut seg, pts, idx) = scene(5);
         let before = seg.clone();
-        let rule = Absorption {
-            min_ratio: 0.7,
-            min_contact: 0.0,
-            max_gap: 0.15,
-        };
-        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 0);
+        let r = rule(0.7, 0.0, 0.15);
+        assert_eq!(absorb(&mut seg, &pts, &idx, &r), 0);
         assert_eq!(seg, before);
         // A gap under the 0.1 m between them: no join either.
-        let rule = Absorption {
-            min_ratio: 0.5,
-            min_contact: 0.0,
-            max_gap: 0.09,
-        };
-        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 0);
+        let r = rule(0.5, 0.0, 0.09);
+        assert_eq!(absorb(&mut seg, &pts, &idx, &r), 0);
         assert_eq!(seg, before);
     }
 
@@ -324,12 +319,8 @@ mod tests {
         // instance (x 1.0): a contact of 0.1.
         for (min_contact, joined) in [(0.1, 1), (0.2, 0)] {
             let (mut seg, pts, idx) = scene(5);
-            let rule = Absorption {
-                min_ratio: 0.5,
-                min_contact,
-                max_gap: 0.15,
-            };
-            assert_eq!(absorb(&mut seg, &pts, &idx, &rule), joined, "{min_contact}");
+            let r = rule(0.5, min_contact, 0.15);
+            assert_eq!(absorb(&mut seg, &pts, &idx, &r), joined, "{min_contact}");
         }
     }
 
@@ -338,19 +329,10 @@ mod tests {
         // With a 0.3 m gap the thing reaches only the 6-point instance; with 1.0 m both, and
         // the 20-point one is the larger: the thing joins it, and the 6-point one stays.
         let (mut seg, pts, idx) = scene(20);
-        let rule = Absorption {
-            min_ratio: 1.0,
-            min_contact: 0.0,
-            max_gap: 1.0,
-        };
-        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 1);
-        let ids: Vec<(u32, i32, u32)> = seg
-            .instances
-            .iter()
-            .map(|i| (i.id, i.class_id, i.num_points))
-            .collect();
+        let r = rule(1.0, 0.0, 1.0);
+        assert_eq!(absorb(&mut seg, &pts, &idx, &r), 1);
         assert_eq!(
-            ids,
+            listed(&seg),
             [(1, 0, 4), (2, CLASS_UNKNOWN, 6), (3, CLASS_UNKNOWN, 30)]
         );
         assert_eq!(seg.instance_ids[1..11], [3; 10]);
@@ -361,7 +343,7 @@ mod tests {
         }
         seg.instances.truncate(2);
         let before = seg.clone();
-        assert_eq!(absorb(&mut seg, &pts, &idx, &rule), 0);
+        assert_eq!(absorb(&mut seg, &pts, &idx, &r), 0);
         assert_eq!(seg, before);
     }
 }
