@@ -754,7 +754,7 @@ mod tests {
     }
 
     #[test]
-    fn an_absorption_is_a_ratio_and_a_gap() {
+    fn an_absorption_is_a_ratio_a_contact_and_a_gap() {
         let mut c = ModelConfig::default_preset();
         // Files written before the field existed have none.
         assert!(!c.to_json().contains("absorption"));

@@ -58,9 +58,10 @@ pub struct PredictArgs {
 /// The fragment absorption's options, shared by `predict` and `tune`.
 #[derive(clap::Args)]
 struct AbsorbArgs {
-    /// Override the fragment absorption: a known-thing instance within --absorb-gap of an
-    /// unknown instance that has at least this many times its points joins it; `off` for
-    /// none, as in the paper (methods that use the model).
+    /// Override the fragment absorption: a known-thing instance joins an unknown instance
+    /// that has at least this many times its points and that it touches (--absorb-contact of
+    /// its points within --absorb-gap); `off` for none, as in the paper (methods that use the
+    /// model).
     #[arg(long, value_parser = parse_or_off)]
     absorb_ratio: Option<OrOff>,
     /// Override the fragment absorption's gap (m, 3D): how close to the unknown instance a
