@@ -155,6 +155,46 @@ pub struct Absorption {
     pub max_gap: f32,
 }
 
+/// Why parts of an [`Absorption`] given over a model's make none (see [`Absorption::over`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AbsorptionParts {
+    /// A gap or contact given with the absorption turned off.
+    PartsWhileOff,
+    /// A gap or contact given, but neither a ratio nor the model's absorption to go with it.
+    NoRatio,
+    /// A ratio given on a model without an absorption, but no gap.
+    NoGap,
+}
+
+impl Absorption {
+    /// What `ratio` (Some(None): none), `gap` and `contact`, each given or not, make over
+    /// `own`, the model's: a part given replaces the model's; without one of the model's, a
+    /// ratio needs a gap and the contact is 0 unless given. Nothing given: `own`. The values
+    /// themselves are checked by [`InferenceConfig::validate`].
+    pub fn over(
+        own: Option<Self>,
+        ratio: Option<Option<f32>>,
+        gap: Option<f32>,
+        contact: Option<f32>,
+    ) -> std::result::Result<Option<Self>, AbsorptionParts> {
+        match ratio {
+            Some(None) if gap.is_some() || contact.is_some() => Err(AbsorptionParts::PartsWhileOff),
+            Some(None) => Ok(None),
+            None if gap.is_none() && contact.is_none() => Ok(own),
+            _ => Ok(Some(Self {
+                min_ratio: ratio
+                    .flatten()
+                    .or(own.map(|a| a.min_ratio))
+                    .ok_or(AbsorptionParts::NoRatio)?,
+                min_contact: contact.or(own.map(|a| a.min_contact)).unwrap_or(0.0),
+                max_gap: gap
+                    .or(own.map(|a| a.max_gap))
+                    .ok_or(AbsorptionParts::NoGap)?,
+            })),
+        }
+    }
+}
+
 /// The widest x or y span (m) of a region: its [`GROUND_CELL`] squares then number at most
 /// 2.5·10^7, which the ground gate's marks hold (29 bits).
 pub const MAX_ROI_SPAN: f32 = 10_000.0;
@@ -799,6 +839,50 @@ mod tests {
             let e = c.validate().unwrap_err().to_string();
             assert!(e.contains("max_gap"), "{e}");
         }
+    }
+
+    #[test]
+    fn absorption_parts_go_over_the_models() {
+        let own = Absorption {
+            min_ratio: 0.3,
+            min_contact: 0.1,
+            max_gap: 0.3,
+        };
+        let over = Absorption::over;
+        assert_eq!(over(Some(own), None, None, None), Ok(Some(own)));
+        assert_eq!(over(None, None, None, None), Ok(None));
+        assert_eq!(over(Some(own), Some(None), None, None), Ok(None));
+        let ratio = Absorption {
+            min_ratio: 0.05,
+            ..own
+        };
+        assert_eq!(
+            over(Some(own), Some(Some(0.05)), None, None),
+            Ok(Some(ratio))
+        );
+        let gap = Absorption {
+            max_gap: 0.2,
+            ..own
+        };
+        assert_eq!(over(Some(own), None, Some(0.2), None), Ok(Some(gap)));
+        // Without the model's: a ratio needs a gap, and the contact is 0 unless given.
+        let fresh = Absorption {
+            min_ratio: 0.05,
+            min_contact: 0.0,
+            max_gap: 0.2,
+        };
+        assert_eq!(
+            over(None, Some(Some(0.05)), Some(0.2), None),
+            Ok(Some(fresh))
+        );
+        let e = Err(AbsorptionParts::NoGap);
+        assert_eq!(over(None, Some(Some(0.05)), None, Some(0.1)), e);
+        let e = Err(AbsorptionParts::NoRatio);
+        assert_eq!(over(None, None, Some(0.2), None), e);
+        assert_eq!(over(None, None, None, Some(0.1)), e);
+        let e = Err(AbsorptionParts::PartsWhileOff);
+        assert_eq!(over(Some(own), Some(None), Some(0.2), None), e);
+        assert_eq!(over(None, Some(None), None, Some(0.1)), e);
     }
 
     #[test]

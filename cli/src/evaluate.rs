@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use osis::config::{Absorption, GroundGate};
+use osis::config::{Absorption, AbsorptionParts, GroundGate};
 use osis::dataset::Dataset;
 use osis::Model;
 use osis_eval::{evaluate, predict, Method, Overrides};
@@ -78,33 +78,29 @@ struct AbsorbArgs {
 impl AbsorbArgs {
     /// The absorption these options set over `model`'s, if they set one (Some(None): off).
     fn absorption(&self, model: Option<&Model>) -> osis::Result<Option<Option<Absorption>>> {
-        let own = model.and_then(|m| m.config().inference.absorption);
-        let bad = |m: &str| Err(osis::Error::InvalidArgument(m.into()));
-        match (self.absorb_ratio, self.absorb_gap, self.absorb_contact) {
-            (None, None, None) => Ok(None),
-            (Some(OrOff(None)), None, None) => Ok(Some(None)),
-            (Some(OrOff(None)), _, _) => {
-                bad("--absorb-gap or --absorb-contact with --absorb-ratio off")
-            }
-            (ratio, gap, contact) => {
-                let min_ratio = match (ratio, own) {
-                    (Some(OrOff(Some(r))), _) => r,
-                    (_, Some(a)) => a.min_ratio,
-                    _ => return bad("the model has no fragment absorption: give --absorb-ratio"),
-                };
-                let max_gap = match (gap, own) {
-                    (Some(g), _) => g,
-                    (_, Some(a)) => a.max_gap,
-                    _ => return bad("the model has no fragment absorption: give --absorb-gap"),
-                };
-                let min_contact = contact.or(own.map(|a| a.min_contact)).unwrap_or(0.0);
-                Ok(Some(Some(Absorption {
-                    min_ratio,
-                    min_contact,
-                    max_gap,
-                })))
-            }
+        let (ratio, gap, contact) = (self.absorb_ratio, self.absorb_gap, self.absorb_contact);
+        if ratio.is_none() && gap.is_none() && contact.is_none() {
+            return Ok(None);
         }
+        let own = model.and_then(|m| m.config().inference.absorption);
+        Absorption::over(own, ratio.map(|r| r.0), gap, contact)
+            .map(Some)
+            .map_err(|why| {
+                osis::Error::InvalidArgument(
+                    match why {
+                        AbsorptionParts::PartsWhileOff => {
+                            "--absorb-gap or --absorb-contact with --absorb-ratio off"
+                        }
+                        AbsorptionParts::NoRatio => {
+                            "the model has no fragment absorption: give --absorb-ratio"
+                        }
+                        AbsorptionParts::NoGap => {
+                            "the model has no fragment absorption: give --absorb-gap"
+                        }
+                    }
+                    .into(),
+                )
+            })
     }
 }
 

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use super::result::osis_result;
 use super::{boundary, boundary_value, fail, null_arg, set_last_error};
 use super::{OSIS_ERR_POISONED, OSIS_OK};
-use crate::config::{Absorption, GroundGate, InferenceConfig};
+use crate::config::{Absorption, AbsorptionParts, GroundGate, InferenceConfig};
 use crate::engine::{Model, Session};
 use crate::error::Error;
 
@@ -289,46 +289,37 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
             None => {}
         }
     }
-    // The absorption: a ratio (with the model's gap and contact or ones given), none (∞), or
-    // the model's (negative); a gap or contact given needs an absorption to apply to.
-    let given = |v: f64| v.is_nan() || v >= 0.0;
+    // The absorption: a ratio (INFINITY: none), a gap and a contact, each negative for the
+    // model's; NaN is kept, so that validation names the field.
+    let given = |v: f64| (v.is_nan() || v >= 0.0).then_some(v);
     let (ratio, gap, contact) = (o.absorb_ratio, o.absorb_gap, o.absorb_contact);
-    if ratio == f64::INFINITY {
-        inf.absorption = None;
-    } else if given(ratio) {
-        match (&mut inf.absorption, given(gap)) {
-            (Some(a), _) => a.min_ratio = ratio as f32,
-            (None, true) => {
-                inf.absorption = Some(Absorption {
-                    min_ratio: ratio as f32,
-                    min_contact: 0.0,
-                    max_gap: gap as f32,
-                })
+    let ratio_given = match ratio {
+        f64::INFINITY => Some(None),
+        v => given(v).map(|v| Some(v as f32)),
+    };
+    let (gap_given, contact_given) = (given(gap), given(contact));
+    inf.absorption = Absorption::over(
+        inf.absorption,
+        ratio_given,
+        gap_given.map(|v| v as f32),
+        contact_given.map(|v| v as f32),
+    )
+    .map_err(|why| {
+        Error::InvalidArgument(match why {
+            AbsorptionParts::NoGap => format!(
+                "options.absorb_ratio is {ratio}, but the model has no fragment absorption: give absorb_gap too"
+            ),
+            AbsorptionParts::NoRatio | AbsorptionParts::PartsWhileOff => {
+                let (name, v) = match gap_given {
+                    Some(v) => ("absorb_gap", v),
+                    None => ("absorb_contact", contact),
+                };
+                format!(
+                    "options.{name} is {v}, but there is no fragment absorption to apply it to (the model has none, or absorb_ratio is INFINITY)"
+                )
             }
-            (None, false) => {
-                return Err(Error::InvalidArgument(format!(
-                    "options.absorb_ratio is {ratio}, but the model has no fragment absorption: give absorb_gap too"
-                )))
-            }
-        }
-    }
-    type Part = fn(&mut Absorption) -> &mut f32;
-    let parts: [(f64, &str, Part); 2] = [
-        (gap, "absorb_gap", |a| &mut a.max_gap),
-        (contact, "absorb_contact", |a| &mut a.min_contact),
-    ];
-    for (v, name, part) in parts {
-        if given(v) {
-            match &mut inf.absorption {
-                Some(a) => *part(a) = v as f32,
-                None => {
-                    return Err(Error::InvalidArgument(format!(
-                        "options.{name} is {v}, but there is no fragment absorption to apply it to (the model has none, or absorb_ratio is INFINITY)"
-                    )))
-                }
-            }
-        }
-    }
+        })
+    })?;
     inf.validate().map_err(|e| {
         Error::InvalidArgument(format!(
             "options: {}",
