@@ -11,9 +11,11 @@
 //! still in registers' reach. A 1×1 layer is one long row per image where its planes allow
 //! (stride 1 read in place; stride 2 with short output rows first sampled into such planes).
 //!
-//! Two kernels take over where they are faster (with AVX2): [`winograd`] runs the 3×3 stride-1
-//! layers, and [`channels`], whose vectors run over output channels, the 3×3 stride-2 layers
-//! whose output rows are not whole register tiles.
+//! Three kernels take over where they are faster (with AVX2; [`kernel`] picks): [`winograd`]
+//! runs the 3×3 stride-1 layers; [`channels`], whose vectors run over output channels, the 3×3
+//! stride-2 layers whose output rows are not whole register tiles; and [`strided`], Winograd's
+//! minimal filtering split by even and odd samples, the other 3×3 stride-2 layers with channels
+//! enough.
 //!
 //! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
 //! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
@@ -29,6 +31,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result,
 use rayon::prelude::*;
 
 mod channels;
+mod strided;
 mod winograd;
 
 const LANES: usize = 8;
@@ -98,6 +101,9 @@ pub struct PackedConv {
     /// `weights` on the first such call (whether a call runs there depends on its input size,
     /// so layers that never do keep one copy of their weights).
     channels: std::sync::OnceLock<channels::ChannelWeights>,
+    /// The weights' transform for the calls [`strided`] runs, made on the first such call (as
+    /// `channels`: a layer whose calls all run on [`channels`] never needs it).
+    strided: std::sync::OnceLock<strided::StridedWeights>,
 }
 
 impl PackedConv {
@@ -126,14 +132,16 @@ impl PackedConv {
             padded[..cout].copy_from_slice(b);
         }
         let bias = padded;
+        let winograd = winograd::covers(&shape)
+            .then(|| winograd::WinogradWeights::new(&shape, weight, &blocks));
         Self {
             shape,
             weights,
             blocks,
             bias,
-            winograd: winograd::covers(&shape)
-                .then(|| winograd::WinogradWeights::new(&shape, weight)),
+            winograd,
             channels: std::sync::OnceLock::new(),
+            strided: std::sync::OnceLock::new(),
         }
     }
 
@@ -247,7 +255,7 @@ impl Prep {
         let (wq, rows, phases, row_step) = if k == 1 {
             (wr, ho, 1, 1)
         } else {
-            (wr + (k - 1) / s, (ho - 1) * s + k, s, s)
+            (whole_vectors(wr + (k - 1) / s), (ho - 1) * s + k, s, s)
         };
         // An aliased input is copied rather than read in place; a copy's planes are spaced
         // apart by an odd number of cache lines.
@@ -618,28 +626,61 @@ fn check(packed: &PackedConv, call: Call) -> Result<usize> {
     Ok(out_len)
 }
 
+/// The kernels of this module, one of which runs each call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernel {
+    Winograd,
+    Channels,
+    Strided,
+    Sampled,
+    Direct,
+}
+
+/// The kernel that runs a call of `shape` on `n` images of h × w: each where it was measured
+/// faster than those after it (see their modules).
+fn kernel(shape: &ConvShape, n: usize, h: usize, w: usize) -> Kernel {
+    if winograd::covers(shape) {
+        Kernel::Winograd
+    } else if channels::covers(shape) && channels::runs(shape, n, h, w) {
+        Kernel::Channels
+    } else if strided::covers(shape) {
+        Kernel::Strided
+    } else if sampled_hw(shape, h, w).is_some() {
+        Kernel::Sampled
+    } else {
+        Kernel::Direct
+    }
+}
+
 /// Run the layer into `out` (n × cout × ho × wo floats, sizes checked), writing every element.
 fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
-    match &packed.winograd {
-        Some(wino) => {
-            let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
-            winograd::forward(packed, wino, call, out, &mut buf);
-            SCRATCH.with(|s| *s.borrow_mut() = buf);
+    let scratch = |f: &dyn Fn(&mut Vec<f32>)| {
+        let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        f(&mut buf);
+        SCRATCH.with(|s| *s.borrow_mut() = buf);
+    };
+    match kernel(&packed.shape, call.n, call.h, call.w) {
+        Kernel::Winograd => {
+            let wino = packed
+                .winograd
+                .as_ref()
+                .expect("packed where winograd covers");
+            scratch(&|buf| winograd::forward(packed, wino, call, out, buf));
         }
-        None if channels::covers(&packed.shape)
-            && channels::runs(&packed.shape, call.n, call.h, call.w) =>
-        {
+        Kernel::Channels => {
             let weights = packed
                 .channels
                 .get_or_init(|| channels::ChannelWeights::new(packed));
             channels::forward(&packed.shape, weights, &packed.bias, call, out);
         }
-        None if sampled_hw(&packed.shape, call.h, call.w).is_some() => {
-            let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
-            sampled_1x1(packed, call, out, &mut buf);
-            SCRATCH.with(|s| *s.borrow_mut() = buf);
+        Kernel::Strided => {
+            let weights = packed
+                .strided
+                .get_or_init(|| strided::StridedWeights::new(packed));
+            strided::forward(packed, weights, call, out);
         }
-        None => direct(packed, packed.shape, call, out),
+        Kernel::Sampled => scratch(&|buf| sampled_1x1(packed, call, out, buf)),
+        Kernel::Direct => direct(packed, packed.shape, call, out),
     }
 }
 
@@ -1496,6 +1537,8 @@ mod tests {
         // Maps of ≥ 64² outputs and ≥ 64 channels, whose rows run channel blocks outer.
         (1, 5, 70, 64, 64, 1, 1),
         (1, 3, 64, 128, 130, 3, 2),
+        // 3×3 stride 2 with channels enough for the strided kernel, on rows of whole tiles.
+        (1, 32, 64, 32, 64, 3, 2),
         // 1×1 stride 2 on sampled pixels in one row (outputs not a whole number of tiles
         // wide): 20 × 20 out with 2 images, and 9 × 6 (above), sampled on one thread; 200
         // channels of 20 × 20, sampled on the pool.
@@ -1607,6 +1650,21 @@ mod tests {
         tol: f32,
         case: usize,
     ) -> PackedConv {
+        against_direct_on(run, shape, n, h, w, seed, tol, case)
+    }
+
+    /// [`against_direct`] through `kernel` in place of [`forward`]'s choice.
+    #[allow(clippy::too_many_arguments)]
+    fn against_direct_on(
+        kernel: impl Fn(&PackedConv, Call, SyncPtr),
+        shape: ConvShape,
+        n: usize,
+        h: usize,
+        w: usize,
+        seed: u64,
+        tol: f32,
+        case: usize,
+    ) -> PackedConv {
         let (cin, cout, k) = (shape.cin, shape.cout, shape.kernel);
         let (ho, wo) = shape.out_hw(h, w).unwrap();
         let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -1616,8 +1674,6 @@ mod tests {
         let r = flat(&rand(&[n, cout, ho, wo], seed + 300));
         let packed = PackedConv::new(shape, &wt, Some(&b));
         let mut got = vec![f32::NAN; n * cout * ho * wo];
-        forward(&packed, &xs, n, h, w, Some(&r), true, &mut got).unwrap();
-        let mut want = vec![f32::NAN; got.len()];
         let call = Call {
             x: &xs,
             n,
@@ -1626,6 +1682,9 @@ mod tests {
             residual: Some(&r),
             relu: true,
         };
+        check(&packed, call).unwrap();
+        kernel(&packed, call, SyncPtr(got.as_mut_ptr()));
+        let mut want = vec![f32::NAN; got.len()];
         direct(&packed, packed.shape, call, SyncPtr(want.as_mut_ptr()));
         assert!(
             got.iter().chain(&want).all(|v| v.is_finite()),
@@ -1724,15 +1783,76 @@ mod tests {
     }
 
     #[test]
+    fn the_strided_kernel_matches_the_direct_kernel() {
+        let strided_kernel = |packed: &PackedConv, call: Call, out: SyncPtr| {
+            let weights = strided::StridedWeights::new(packed);
+            strided::forward(packed, &weights, call, out);
+        };
+        // Odd sizes and one-pixel outputs; several images; blocks of 6 and 4 channels, the
+        // last padded; small maps with rows of tiles end to end; a row wider than a task
+        // (pieces, the last one short) with its 160 input channels in passes.
+        for (i, &(n, cin, cout, h, w)) in [
+            (1, 32, 32, 13, 9),
+            (1, 16, 32, 1, 2),
+            (2, 40, 70, 33, 66),
+            (1, 64, 64, 40, 40),
+            (3, 24, 48, 10, 30),
+            (1, 160, 32, 10, 1030),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let shape = ConvShape {
+                cin,
+                cout,
+                kernel: 3,
+                stride: 2,
+                pad: 1,
+            };
+            if !strided::covers(&shape) {
+                return; // no AVX2 here: the direct kernel runs these shapes anyway
+            }
+            against_direct_on(strided_kernel, shape, n, h, w, 1300 + i as u64, 1e-5, i);
+        }
+        let plan = |cin, cout, h: usize, w: usize| {
+            let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
+            strided::tasks(1, th, tw, cin, cout, 2)
+        };
+        // The wide row above: four pieces of 72 tiles (258 in all), eight passes of 20.
+        let wide = plan(160, 32, 10, 1030);
+        assert_eq!((wide.rows, wide.columns, wide.pieces), (1, 72, 4));
+        assert_eq!(wide.pass, 20);
+        // `default`'s 24 → 32 at 160² stays on the direct kernel, `paper`'s layers do not,
+        // and rows that are not whole tiles go to the channel kernel first.
+        let shape = |cin, cout| ConvShape {
+            cin,
+            cout,
+            kernel: 3,
+            stride: 2,
+            pad: 1,
+        };
+        if strided::covers(&shape(32, 64)) {
+            assert_eq!(kernel(&shape(24, 32), 1, 160, 160), Kernel::Direct);
+            assert_eq!(kernel(&shape(160, 32), 1, 1024, 1024), Kernel::Strided);
+            assert_eq!(kernel(&shape(64, 128), 1, 256, 256), Kernel::Strided);
+            assert_eq!(kernel(&shape(64, 96), 1, 40, 40), Kernel::Channels);
+        }
+    }
+
+    #[test]
     fn winograd_tasks_take_rows_of_tiles_end_to_end_where_it_saves_rounds() {
         // (images, tile rows, tiles per row, channels, threads) → rows per task.
-        assert_eq!(winograd::rows_per_task(1, 20, 20, 64 + 66, 2), 2);
-        assert_eq!(winograd::rows_per_task(1, 10, 10, 96 + 96, 2), 5);
+        let rows = |images, th, tw, channels: usize, threads| {
+            let column_bytes = 16 * channels * std::mem::size_of::<f32>();
+            winograd::rows_per_task(images, th, tw, column_bytes, winograd::TASK_BYTES, threads)
+        };
+        assert_eq!(rows(1, 20, 20, 64 + 64, 2), 2);
+        assert_eq!(rows(1, 10, 10, 96 + 96, 2), 5);
         // Rows of whole vectors: one row a task already wastes nothing.
-        assert_eq!(winograd::rows_per_task(1, 40, 40, 32 + 36, 2), 1);
-        assert_eq!(winograd::rows_per_task(1, 128, 128, 128 + 132, 2), 1);
+        assert_eq!(rows(1, 40, 40, 32 + 32, 2), 1);
+        assert_eq!(rows(1, 128, 128, 128 + 128, 2), 1);
         // A task's buffers stay within TASK_BYTES (1 MiB): 2 048 channels allow one row only.
-        assert_eq!(winograd::rows_per_task(1, 10, 10, 2048, 2), 1);
+        assert_eq!(rows(1, 10, 10, 2048, 2), 1);
     }
 
     #[test]

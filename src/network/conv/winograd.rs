@@ -4,8 +4,8 @@
 //! Each 2 × 2 block of outputs ("tile") is `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`, where `d` is the 4 × 4
 //! input patch under it and `g` the 3 × 3 kernel: 16 products per input channel instead of 36.
 //! Summed over input channels, the 16 products become 16 independent matrix products
-//! `M_ξ = U_ξ · V_ξ` (cout × cin by cin × tiles), which run on the same 6 × 16 AVX2 register
-//! tile as the direct kernel. One task transforms a row of tiles of one image (or a few, laid end
+//! `M_ξ = U_ξ · V_ξ` (cout × cin by cin × tiles), which run on the register tiles of the direct
+//! kernel (6 or 4 output channels × 16 pixels), in its blocks of output channels. One task transforms a row of tiles of one image (or a few, laid end
 //! to end, on small maps), multiplies and transforms back, so that its buffers stay within reach
 //! of L2; bias, residual add and ReLU are fused into the output transform.
 //!
@@ -23,11 +23,12 @@ use rayon::prelude::*;
 use super::finish8;
 use super::{
     plane_len, prepare, whole_vectors, Call, ConvShape, Epilogue, PackedConv, Prep, SyncPtr, LANES,
-    NJ,
+    NJ, NJ_NARROW,
 };
 
-/// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][cout / 6][cin][6]` (zero-padded
-/// output channels), the layout of the register tile's broadcasts.
+/// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out `[ξ][block][cin][width]` over the direct
+/// kernel's blocks of output channels (6 and 4 wide, the last zero-padded), the layout of the
+/// register tile's broadcasts: see [`point_weights`].
 #[derive(Debug)]
 pub(super) struct WinogradWeights {
     u: Vec<f32>,
@@ -50,11 +51,11 @@ pub(super) fn avx2() -> bool {
 }
 
 impl WinogradWeights {
-    /// `weight`: (cout, cin, 3, 3) row-major.
-    pub(super) fn new(shape: &ConvShape, weight: &[f32]) -> Self {
+    /// `weight`: (cout, cin, 3, 3) row-major; `blocks`: the layer's blocks of output channels.
+    pub(super) fn new(shape: &ConvShape, weight: &[f32], blocks: &[(usize, usize)]) -> Self {
         let (cin, cout) = (shape.cin, shape.cout);
-        let blocks = cout.div_ceil(NJ);
-        let mut u = vec![0.0; 16 * blocks * cin * NJ];
+        let coutp = padded_channels(blocks);
+        let mut u = vec![0.0; 16 * coutp * cin];
         // G = [[1, 0, 0], [½, ½, ½], [½, −½, ½], [0, 0, 1]].
         let gt = |g: [f32; 3]| {
             [
@@ -73,14 +74,36 @@ impl WinogradWeights {
                 for i in 0..4 {
                     let row = gt([cols[0][i], cols[1][i], cols[2][i]]);
                     for (j, v) in row.into_iter().enumerate() {
-                        let xi = i * 4 + j;
-                        u[((xi * blocks + co / NJ) * cin + ci) * NJ + co % NJ] = v;
+                        u[point_weights(i * 4 + j, coutp, cin, blocks, co, ci)] = v;
                     }
                 }
             }
         }
         Self { u }
     }
+}
+
+/// Output channels of `blocks` (the last block's padding included).
+pub(super) fn padded_channels(blocks: &[(usize, usize)]) -> usize {
+    blocks.last().map_or(0, |&(c0, width)| c0 + width)
+}
+
+/// Where `U_ξ`'s weight of output channel `co` and input channel `ci` lies, in weights laid out
+/// `[ξ][block][cin][width]` over `blocks` (`coutp` channels in all): block (c0, width) of point
+/// ξ is cin × width floats from (ξ · coutp + c0) · cin.
+pub(super) fn point_weights(
+    xi: usize,
+    coutp: usize,
+    cin: usize,
+    blocks: &[(usize, usize)],
+    co: usize,
+    ci: usize,
+) -> usize {
+    let &(c0, width) = blocks
+        .iter()
+        .find(|&&(c0, width)| (c0..c0 + width).contains(&co))
+        .expect("the blocks cover every output channel");
+    (xi * coutp + c0) * cin + ci * width + co - c0
 }
 
 thread_local! {
@@ -91,10 +114,11 @@ thread_local! {
 /// Bytes of one task's transformed input and products (16 × (cin + cout) × its [`stride`]) up
 /// to which it may take more than one row of tiles. Twice L2 (512 KiB here): 96 → 96 at 20² ran
 /// 0.27 ms with five rows a task (688 KiB), 0.29 with three (384 KiB) and 0.32 with one.
-const TASK_BYTES: usize = 1024 * 1024;
+pub(super) const TASK_BYTES: usize = 1024 * 1024;
 
 /// Rows of tiles per task, for `images` images of `th` rows of `tw` tiles each, on `threads`
-/// threads: the count that finishes soonest when each round of tasks costs its product
+/// threads, where a task's buffers take `column_bytes` per column and may take up to `budget`
+/// bytes when it has more than one row: the count that finishes soonest when each round of tasks costs its product
 /// columns (`R·tw`, padded to whole vectors). One row of 20 tiles took 24 columns, a sixth of
 /// them padding, and a map of 10 rows of 10 tiles ran in five rounds of 16 columns each on two
 /// threads; rows end to end waste only the last vector's padding, and fewer, larger tasks
@@ -103,20 +127,21 @@ pub(super) fn rows_per_task(
     images: usize,
     th: usize,
     tw: usize,
-    channels: usize,
+    column_bytes: usize,
+    budget: usize,
     threads: usize,
 ) -> usize {
     let columns = |r: usize| whole_vectors(r * tw);
     let cost = |r: usize| (images * th.div_ceil(r)).div_ceil(threads) * columns(r);
     (1..=th)
-        .filter(|&r| r == 1 || 16 * channels * stride(r, tw) * 4 <= TASK_BYTES)
+        .filter(|&r| r == 1 || column_bytes * stride(r, tw) <= budget)
         .min_by_key(|&r| (cost(r), r))
         .unwrap_or(1)
 }
 
 /// Floats per row of a task's buffers for `rows` rows of `tw` tiles laid end to end: the last
 /// row starts at (rows − 1)·tw and is transformed in whole vectors.
-fn stride(rows: usize, tw: usize) -> usize {
+pub(super) fn stride(rows: usize, tw: usize) -> usize {
     whole_vectors((rows - 1) * tw + whole_vectors(tw))
 }
 
@@ -164,13 +189,15 @@ pub(super) fn forward(
         );
     }
     let src: &[f32] = scratch;
-    let blocks = cout.div_ceil(NJ);
-    let coutp = blocks * NJ;
+    let blocks = &packed.blocks;
+    let coutp = padded_channels(blocks);
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     // A task's rows of tiles lie end to end in its buffers: row r's tiles at columns r·tw ..,
     // each row transformed in whole vectors, whose padding the next row overwrites. `stride`
     // columns hold the last row's padding too.
-    let task_rows = rows_per_task(n, th, tw, cin + coutp, rayon::current_num_threads());
+    let column_bytes = 16 * (cin + coutp) * std::mem::size_of::<f32>();
+    let threads = rayon::current_num_threads();
+    let task_rows = rows_per_task(n, th, tw, column_bytes, TASK_BYTES, threads);
     let stride = stride(task_rows, tw);
     let tasks = th.div_ceil(task_rows);
     (0..n * tasks).into_par_iter().for_each(|unit| {
@@ -179,8 +206,12 @@ pub(super) fn forward(
         let columns = whole_vectors(mine * tw);
         TILES.with(|t| {
             let (v, m) = &mut *t.borrow_mut();
-            v.resize(16 * cin * stride, 0.0);
-            m.resize(16 * coutp * stride, 0.0);
+            // The 16 points' blocks of V and of M, each an odd number of cache lines long: a
+            // multiple of 4 KiB apart, the output transform's 16 loads of a tile shared one L1
+            // set (64 → 64 at 256² ran 1.12× faster apart, 128 → 128 at 128² 1.07×).
+            let (vx, mx) = (plane_len(cin * stride), plane_len(coutp * stride));
+            v.resize(16 * vx, 0.0);
+            m.resize(16 * mx, 0.0);
             let e = Epilogue {
                 // SAFETY: image img's output (and residual) planes; this task writes only rows
                 // 2·ty0 .. 2·(ty0 + mine) of them.
@@ -199,28 +230,35 @@ pub(super) fn forward(
             // SAFETY: the prepared image has rows 2·ty .. 2·ty + 3 of every tile row ty < th,
             // with wq = tp + 1 columns per phase; row r's transform writes columns
             // r·tw .. r·tw + tp ≤ stride of v, and its output transform reads as many of m;
-            // v and m hold 16 × cin × stride and 16 × coutp × stride floats (columns ≤ stride);
-            // wino.u holds 16 × blocks × cin × 6.
+            // v and m hold 16 blocks of vx ≥ cin × stride and of mx ≥ coutp × stride floats
+            // (columns ≤ stride);
+            // wino.u holds 16 × coutp × cin.
             unsafe {
                 // In order: each row overwrites the padding of the one before.
                 for r in 0..mine {
                     let base = src.as_ptr().add(img * prep.image + 2 * (ty0 + r) * wq);
-                    input_transform(base, prep, cin, tp, stride, v.as_mut_ptr().add(r * tw));
+                    input_transform(base, prep, cin, tp, stride, vx, v.as_mut_ptr().add(r * tw));
                 }
                 for xi in 0..16 {
-                    products(
-                        wino.u.as_ptr().add(xi * blocks * cin * NJ),
-                        v.as_ptr().add(xi * cin * stride),
+                    let weights = PointWeights {
+                        u: wino.u.as_ptr().add(xi * coutp * cin),
                         cin,
                         blocks,
+                    };
+                    let m = m.as_mut_ptr().add(xi * mx);
+                    products(
+                        weights,
+                        0..cin,
+                        v.as_ptr().add(xi * vx),
                         columns,
                         stride,
-                        m.as_mut_ptr().add(xi * coutp * stride),
+                        m,
+                        false,
                     );
                 }
                 for r in 0..mine {
                     let m = m.as_ptr().add(r * tw);
-                    output_transform(m, coutp * stride, stride, tw, ty0 + r, h, e);
+                    output_transform(m, mx, stride, tw, ty0 + r, h, e);
                 }
             }
         });
@@ -230,11 +268,11 @@ pub(super) fn forward(
 /// `V[ξ][ci][tx] = (Bᵀ d B)_ξ` for the tiles of one tile row, eight at a time (tp of them,
 /// the last vector's past the row's end), with
 /// Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]; `V[ξ][ci]` is a row of
-/// `stride` floats.
+/// `stride` floats, `V[ξ]` `vx` floats after `V[ξ − 1]`.
 ///
 /// # Safety
 /// `base` addresses the first of four prepared rows of channel 0 (as `prep`); `v` holds
-/// (16 × cin − 1) × stride + tp floats.
+/// 15 × vx + (cin − 1) × stride + tp floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)] // j indexes the four rows' columns together
@@ -244,6 +282,7 @@ unsafe fn input_transform(
     cin: usize,
     tp: usize,
     stride: usize,
+    vx: usize,
     v: *mut f32,
 ) {
     use std::arch::x86_64::*;
@@ -274,68 +313,97 @@ unsafe fn input_transform(
                     _mm256_sub_ps(a[1][j], a[3][j]),
                 ];
                 for (i, c) in col.into_iter().enumerate() {
-                    _mm256_storeu_ps(v.add(((i * 4 + j) * cin + ci) * stride + tv), c);
+                    _mm256_storeu_ps(v.add((i * 4 + j) * vx + ci * stride + tv), c);
                 }
             }
         }
     }
 }
 
-/// `M_ξ = U_ξ · V_ξ`: (blocks·6 × cin) by (cin × columns), on 6 × 16 register tiles; rows of
-/// V and M are `stride` floats apart.
+/// One transform point's weights `U_ξ`, laid out as [`point_weights`] says.
+#[derive(Clone, Copy)]
+pub(super) struct PointWeights<'a> {
+    pub u: *const f32,
+    /// The layer's input channels.
+    pub cin: usize,
+    pub blocks: &'a [(usize, usize)],
+}
+
+/// `M_ξ (+)= U_ξ[:, channels] · V_ξ`: (coutp × the input channels `channels`) by (those
+/// channels × columns), on 6 × 16 and 4 × 16 register tiles; rows of V (one per channel of
+/// `channels`, the first at `v`) and of M are `stride` floats apart. With `accumulate`, the
+/// products are added to what M holds.
 ///
 /// # Safety
-/// `u` holds blocks × cin × 6 floats, `v` cin × stride, `m` blocks·6 × stride; columns is a
-/// multiple of 8, at most stride.
+/// `u` holds the point's coutp × cin weights, `v` channels.len() × stride floats, `m` coutp ×
+/// stride; columns is a multiple of 8, at most stride; channels lie within cin.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn products(
-    u: *const f32,
+pub(super) unsafe fn products(
+    u: PointWeights,
+    channels: std::ops::Range<usize>,
     v: *const f32,
-    cin: usize,
-    blocks: usize,
     columns: usize,
     stride: usize,
     m: *mut f32,
+    accumulate: bool,
 ) {
+    type Tile = unsafe fn(*const f32, *const f32, usize, usize, *mut f32, bool);
+    let count = channels.len();
     let mut t0 = 0;
     while t0 < columns {
-        type Tile = unsafe fn(*const f32, *const f32, usize, usize, *mut f32);
-        let (tile, width): (Tile, usize) = if columns - t0 >= 2 * LANES {
-            (product_tile::<2>, 2 * LANES)
-        } else {
-            (product_tile::<1>, LANES)
-        };
-        for cb in 0..blocks {
-            let (wu, out) = (u.add(cb * cin * NJ), m.add(cb * NJ * stride + t0));
-            tile(wu, v.add(t0), cin, stride, out);
+        let vectors = if columns - t0 >= 2 * LANES { 2 } else { 1 };
+        for &(c0, width) in u.blocks {
+            let tile: Tile = match (vectors, width == NJ) {
+                (2, true) => product_tile::<2, NJ>,
+                (2, false) => product_tile::<2, NJ_NARROW>,
+                (_, true) => product_tile::<1, NJ>,
+                (_, false) => product_tile::<1, NJ_NARROW>,
+            };
+            let wu = u.u.add(c0 * u.cin + channels.start * width);
+            tile(
+                wu,
+                v.add(t0),
+                count,
+                stride,
+                m.add(c0 * stride + t0),
+                accumulate,
+            );
         }
-        t0 += width;
+        t0 += vectors * LANES;
     }
 }
 
-/// One 6 × (V·8) tile of `M_ξ`.
+/// One J × (V·8) tile of `M_ξ`.
 ///
 /// # Safety
-/// As [`products`], for the tile's 6 rows and V·8 columns.
+/// As [`products`], for the tile's J rows and V·8 columns; `u` holds cin × J weights.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)]
-unsafe fn product_tile<const V: usize>(
+unsafe fn product_tile<const V: usize, const J: usize>(
     u: *const f32,
     v: *const f32,
     cin: usize,
     tp: usize,
     m: *mut f32,
+    accumulate: bool,
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm256_setzero_ps(); V]; NJ];
+    let mut acc = [[_mm256_setzero_ps(); V]; J];
+    if accumulate {
+        for j in 0..J {
+            for i in 0..V {
+                acc[j][i] = _mm256_loadu_ps(m.add(j * tp + i * LANES));
+            }
+        }
+    }
     for ci in 0..cin {
         let mut x = [_mm256_setzero_ps(); V];
         for (i, xi) in x.iter_mut().enumerate() {
             *xi = _mm256_loadu_ps(v.add(ci * tp + i * LANES));
         }
-        let wp = u.add(ci * NJ);
+        let wp = u.add(ci * J);
         for (j, aj) in acc.iter_mut().enumerate() {
             let wv = _mm256_broadcast_ss(&*wp.add(j));
             for i in 0..V {
@@ -343,7 +411,7 @@ unsafe fn product_tile<const V: usize>(
             }
         }
     }
-    for j in 0..NJ {
+    for j in 0..J {
         for i in 0..V {
             _mm256_storeu_ps(m.add(j * tp + i * LANES), acc[j][i]);
         }
@@ -414,19 +482,27 @@ unsafe fn output_transform(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn input_transform(_: *const f32, _: Prep, _: usize, _: usize, _: usize, _: *mut f32) {
-    unreachable!("covers() is false off x86_64")
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn products(
+unsafe fn input_transform(
     _: *const f32,
-    _: *const f32,
+    _: Prep,
     _: usize,
     _: usize,
     _: usize,
     _: usize,
     _: *mut f32,
+) {
+    unreachable!("covers() is false off x86_64")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+pub(super) unsafe fn products(
+    _: PointWeights,
+    _: std::ops::Range<usize>,
+    _: *const f32,
+    _: usize,
+    _: usize,
+    _: *mut f32,
+    _: bool,
 ) {
     unreachable!("covers() is false off x86_64")
 }

@@ -1,0 +1,534 @@
+//! A Winograd-style minimal filtering algorithm for the 3×3 stride-2, padding-1 layers, by
+//! splitting the input into its even and odd samples.
+//!
+//! In one dimension, two outputs of a stride-2 3-tap filter `g` read five padded inputs
+//! d0 … d4: y0 = g0·d0 + g1·d1 + g2·d2 and y1 = g0·d2 + g1·d3 + g2·d4. The even inputs (d0, d2,
+//! d4) meet the taps (g0, g2) as a stride-1 2-tap filter, which Winograd's F(2, 2) computes with
+//! 3 products; the odd ones (d1, d3) meet g1 alone, 2 products; 5 in all instead of 6:
+//!
+//! ```text
+//! Bᵀ d = [d0 − d2, d2, d4 − d2, d1, d3],   G g = [g0, g0 + g2, g2, g1, g1],
+//! y = Aᵀ (G g ⊙ Bᵀ d),   Aᵀ = [[1, 1, 0, 1, 0], [0, 1, 1, 0, 1]].
+//! ```
+//!
+//! Every coefficient is 0 or ±1: the transforms only add and subtract. In two dimensions each
+//! 2 × 2 block of outputs ("tile") is `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A` over the 5 × 5 input patch
+//! `d` under it: 25 products per input channel instead of 36. Summed over input channels, they
+//! are 25 matrix products `M_ξ = U_ξ · V_ξ` (cout × cin by cin × tiles) on the register tiles
+//! of [`super::winograd`], with its task layout: a task takes a row of tiles of one image (or a
+//! few rows laid end to end, on small maps), or a piece of a row where a whole row's products
+//! would outgrow L2 (the `paper` stem's 256 tiles a row go in four pieces). Its input channels
+//! go in passes whose transformed input stays in L2, each pass adding its products to the last
+//! one's; then the output transform, with the bias, residual add and ReLU fused.
+//!
+//! Each task lays out one input channel's rows at a time, zero-padded and split into the four
+//! column phases modulo 4: the five columns of tile `tx` are then `P0[tx], P1[tx], P2[tx],
+//! P3[tx], P0[tx + 1]`, so eight neighbouring tiles are five contiguous loads per row.
+//!
+//! AVX2 + FMA only; elsewhere the direct kernel runs these layers.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+#[cfg(target_arch = "x86_64")]
+use super::finish8;
+use super::winograd::{
+    padded_channels, point_weights, products, rows_per_task, stride, PointWeights,
+};
+use super::{plane_len, whole_vectors, Call, ConvShape, Epilogue, PackedConv, SyncPtr, LANES};
+
+/// Transform points per tile (5 × 5).
+pub(super) const POINTS: usize = 25;
+
+/// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out as [`point_weights`] says.
+#[derive(Debug)]
+pub(super) struct StridedWeights {
+    u: Vec<f32>,
+}
+
+/// Whether this module runs `shape` on this CPU: 3×3 stride-2 layers with padding 1 and
+/// enough channels that the products outweigh the transforms (which cost per input and per
+/// output channel, the products per pair): cin·cout ≥ 16·(cin + cout). Against the direct
+/// kernel, in calls interleaved one by one: `paper`'s 64 → 128 at 256² took 0.80–0.84 of its
+/// time, 160 → 32 at 1024² 0.86–0.97, 32 → 64 at 512² 0.86–1.01, 128 → 256 at 128²
+/// 0.94–1.01; `default`'s 24 → 32 at 160² (13.7 on the left of that rule) 0.91–1.00, its 24 →
+/// 24 at 320² (12) 1.07–1.15.
+pub(super) fn covers(shape: &ConvShape) -> bool {
+    let (cin, cout) = (shape.cin, shape.cout);
+    shape.kernel == 3
+        && shape.stride == 2
+        && shape.pad == 1
+        && cin * cout >= 16 * (cin + cout)
+        && super::winograd::avx2()
+}
+
+/// `G g` of one 3-tap filter.
+fn gt(g: [f32; 3]) -> [f32; 5] {
+    [g[0], g[0] + g[2], g[2], g[1], g[1]]
+}
+
+impl StridedWeights {
+    /// The weights of `packed`, from the direct kernel's blocks.
+    pub(super) fn new(packed: &PackedConv) -> Self {
+        let shape = packed.shape;
+        let (cin, cout, blocks) = (shape.cin, shape.cout, &packed.blocks[..]);
+        let coutp = padded_channels(blocks);
+        let mut u = vec![0.0; POINTS * coutp * cin];
+        for &(c0, width) in blocks {
+            let block = &packed.weights[c0 * cin * 9..][..width * cin * 9];
+            for co in c0..(c0 + width).min(cout) {
+                for ci in 0..cin {
+                    let g = |t: usize| block[(ci * 9 + t) * width + co - c0];
+                    // G g (5 × 3), column by column, then (G g) Gᵀ row by row.
+                    let cols: Vec<[f32; 5]> =
+                        (0..3).map(|c| gt([g(c), g(3 + c), g(6 + c)])).collect();
+                    for i in 0..5 {
+                        let row = gt([cols[0][i], cols[1][i], cols[2][i]]);
+                        for (j, v) in row.into_iter().enumerate() {
+                            u[point_weights(i * 5 + j, coutp, cin, blocks, co, ci)] = v;
+                        }
+                    }
+                }
+            }
+        }
+        Self { u }
+    }
+}
+
+thread_local! {
+    /// One task's transformed input and products, and one input channel's laid-out rows,
+    /// reused from task to task on a worker.
+    static BUFFERS: RefCell<(Vec<f32>, Vec<f32>, Vec<f32>)> =
+        const { RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+}
+
+/// Bytes of one task's products (25 × cout × its columns) up to which it takes whole rows of
+/// tiles (more than one where [`rows_per_task`] says so); past it, a row goes in pieces.
+const PRODUCT_BYTES: usize = 256 * 1024;
+
+/// Input channels ahead of the one being laid out whose rows are asked for (see [`prefetch`]).
+const PREFETCH: usize = 2;
+
+/// Bytes of the transformed input of one pass over input channels (25 × channels × columns):
+/// the passes' products add up in the task's M, and each pass's V stays in L2 beside them.
+const INPUT_BYTES: usize = 160 * 1024;
+
+/// How a call's tiles are shared out: `rows` rows of tiles per task, or pieces of `columns`
+/// tiles of one row (`pieces` of them a row); and `pass` input channels a pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) struct Tasks {
+    pub rows: usize,
+    pub columns: usize,
+    pub pieces: usize,
+    pub pass: usize,
+}
+
+/// The tasks for `images` images of `th` rows of `tw` tiles, with `cin` input and `coutp`
+/// (padded) output channels, on `threads` threads.
+pub(super) fn tasks(
+    images: usize,
+    th: usize,
+    tw: usize,
+    cin: usize,
+    coutp: usize,
+    threads: usize,
+) -> Tasks {
+    let bytes = |channels: usize| POINTS * channels * std::mem::size_of::<f32>();
+    let most = (PRODUCT_BYTES / bytes(coutp) / LANES * LANES).max(LANES);
+    let (rows, columns, pieces) = if whole_vectors(tw) <= most {
+        let rows = rows_per_task(images, th, tw, bytes(coutp), PRODUCT_BYTES, threads);
+        (rows, tw, 1)
+    } else {
+        let columns = whole_vectors(tw.div_ceil(tw.div_ceil(most)));
+        (1, columns, tw.div_ceil(columns))
+    };
+    let passes = (bytes(cin) * stride(rows, columns)).div_ceil(INPUT_BYTES);
+    Tasks {
+        rows,
+        columns,
+        pieces,
+        pass: cin.div_ceil(passes),
+    }
+}
+
+/// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
+pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call, dst: SyncPtr) {
+    let Call {
+        x,
+        n,
+        h,
+        w,
+        residual,
+        relu,
+    } = call;
+    let shape = packed.shape;
+    let (cin, cout) = (shape.cin, shape.cout);
+    let (ho, wo) = shape.out_hw(h, w).expect("checked by the caller");
+    let (th, tw) = (ho.div_ceil(2), wo.div_ceil(2));
+    let blocks = &packed.blocks;
+    let coutp = padded_channels(blocks);
+    let plan = tasks(n, th, tw, cin, coutp, rayon::current_num_threads());
+    // Columns of a task's buffers: its rows of tiles end to end, each transformed in whole
+    // vectors (whose padding the next row overwrites), and the last row's padding.
+    let stride = stride(plan.rows, plan.columns);
+    let per_image = th.div_ceil(plan.rows) * plan.pieces;
+    // Laid-out columns per phase: tile tx's last column is phase 0 of tile tx + 1.
+    let cp = whole_vectors(plan.columns) + 1;
+    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
+    (0..n * per_image).into_par_iter().for_each(|unit| {
+        let (img, rest) = (unit / per_image, unit % per_image);
+        let (ty0, tx0) = (
+            rest / plan.pieces * plan.rows,
+            rest % plan.pieces * plan.columns,
+        );
+        let mine = plan.rows.min(th - ty0);
+        let width = plan.columns.min(tw - tx0);
+        let columns = whole_vectors((mine - 1) * width + width);
+        let image = &x[img * cin * h * w..][..cin * h * w];
+        BUFFERS.with(|b| {
+            let (v, m, lay) = &mut *b.borrow_mut();
+            // The points' blocks of V and of M, each an odd number of cache lines long (a
+            // multiple of 4 KiB apart, the output transform's 25 loads of a tile shared one L1
+            // set: 64 → 128 at 256² ran 1.2× faster apart).
+            let m_stride = plane_len(coutp * stride);
+            v.resize(POINTS * plane_len(plan.pass * stride), 0.0);
+            m.resize(POINTS * m_stride, 0.0);
+            lay.resize((4 * mine + 1) * 4 * cp, 0.0);
+            for c0 in (0..cin).step_by(plan.pass) {
+                let pass = c0..(c0 + plan.pass).min(cin);
+                let xi_stride = plane_len(pass.len() * stride);
+                for ci in pass.clone() {
+                    let plane = |c: usize| &image[c * h * w..][..h * w];
+                    if ci + PREFETCH < cin {
+                        prefetch(
+                            plane(ci + PREFETCH),
+                            h,
+                            w,
+                            4 * ty0..4 * (ty0 + mine) + 1,
+                            tx0,
+                            cp,
+                        );
+                    }
+                    lay_out(plane(ci), h, w, 4 * ty0, tx0, cp, lay);
+                    // In order: each row overwrites the padding of the one before.
+                    for r in 0..mine {
+                        // SAFETY: lay holds rows 4r .. 4r + 4 of 4 phases of cp columns, cp
+                        // ≥ whole_vectors(width) + 1; v holds 25 × pass × stride floats, and
+                        // row r's columns r·width .. r·width + whole_vectors(width) ≤ stride.
+                        unsafe {
+                            input_transform(
+                                lay.as_ptr().add(4 * r * 4 * cp),
+                                cp,
+                                whole_vectors(width),
+                                xi_stride,
+                                v.as_mut_ptr().add((ci - c0) * stride + r * width),
+                            );
+                        }
+                    }
+                }
+                for xi in 0..POINTS {
+                    let u = PointWeights {
+                        // SAFETY: point ξ's coutp × cin weights.
+                        u: unsafe { weights.u.as_ptr().add(xi * coutp * cin) },
+                        cin,
+                        blocks,
+                    };
+                    // SAFETY: v holds the pass's 25 × pass × stride floats, m 25 × coutp ×
+                    // stride; columns ≤ stride is a multiple of 8. The first pass stores, the
+                    // others add.
+                    unsafe {
+                        products(
+                            u,
+                            pass.clone(),
+                            v.as_ptr().add(xi * xi_stride),
+                            columns,
+                            stride,
+                            m.as_mut_ptr().add(xi * m_stride),
+                            c0 > 0,
+                        );
+                    }
+                }
+            }
+            let e = Epilogue {
+                // SAFETY: image img's output (and residual) planes; this task writes only
+                // output rows 2·ty0 .. 2·(ty0 + mine), columns 2·tx0 .. 2·(tx0 + width).
+                out: unsafe { dst.get().add(img * cout * ho * wo) },
+                residual: if res == 0 {
+                    std::ptr::null()
+                } else {
+                    unsafe { (res as *const f32).add(img * cout * ho * wo) }
+                },
+                bias: packed.bias.as_ptr(),
+                stride: ho * wo,
+                channels: cout,
+                pixels: wo,
+                relu,
+            };
+            for r in 0..mine {
+                // SAFETY: row r's products are columns r·width .. of every ξ's block of m,
+                // whole vectors of them within stride; the epilogue covers the image.
+                unsafe {
+                    output_transform(
+                        m.as_ptr().add(r * width),
+                        m_stride,
+                        stride,
+                        tx0,
+                        width,
+                        ty0 + r,
+                        ho,
+                        e,
+                    );
+                }
+            }
+        });
+    });
+}
+
+/// Padded rows `row0 .. row0 + rows` of one input channel `src` (h × w) into `lay` (`rows`
+/// rows of 4 phases of `cp` columns): column j of phase q holds padded column 4·(tx0 + j) + q,
+/// input column 4·(tx0 + j) + q − 1, zero outside the input.
+fn lay_out(src: &[f32], h: usize, w: usize, row0: usize, tx0: usize, cp: usize, lay: &mut [f32]) {
+    for (r, out) in lay.chunks_exact_mut(4 * cp).enumerate() {
+        let Some(iy) = (row0 + r).checked_sub(1).filter(|&iy| iy < h) else {
+            out.fill(0.0);
+            continue;
+        };
+        let row = &src[iy * w..][..w];
+        // Padded columns c0 .. c0 + 4·cp, of which input columns c0 − 1 .. lie inside.
+        let c0 = 4 * tx0;
+        let (p0, p1, p2, p3) = {
+            let (a, rest) = out.split_at_mut(cp);
+            let (b, rest) = rest.split_at_mut(cp);
+            let (c, d) = rest.split_at_mut(cp);
+            (a, b, c, d)
+        };
+        // Eight tiles' columns at a time (32 inputs, a 4 × 8 transpose) where they all lie
+        // inside the input, the rest one by one.
+        let mut j = 0;
+        #[cfg(target_arch = "x86_64")]
+        while j + LANES < cp {
+            let first = c0 + 4 * j; // padded column of phase 0, input column first − 1
+            if first >= 1 && first - 1 + 4 * LANES <= w {
+                // SAFETY: input columns first − 1 .. first + 31 lie in the row; phases q
+                // hold columns j .. j + 8 < cp.
+                unsafe {
+                    deinterleave4(
+                        row.as_ptr().add(first - 1),
+                        [
+                            p0.as_mut_ptr().add(j),
+                            p1.as_mut_ptr().add(j),
+                            p2.as_mut_ptr().add(j),
+                            p3.as_mut_ptr().add(j),
+                        ],
+                    )
+                };
+            } else {
+                for k in j..j + LANES {
+                    one(
+                        row,
+                        c0 + 4 * k,
+                        [&mut p0[k], &mut p1[k], &mut p2[k], &mut p3[k]],
+                    );
+                }
+            }
+            j += LANES;
+        }
+        for k in j..cp {
+            one(
+                row,
+                c0 + 4 * k,
+                [&mut p0[k], &mut p1[k], &mut p2[k], &mut p3[k]],
+            );
+        }
+    }
+}
+
+/// Ask for the padded rows `rows` of one input channel `src` (h × w), the columns a task lays
+/// out (tiles tx0 .., `cp` of them), to be brought into L2. A task's rows of one channel are
+/// short pieces of rows far apart (the stem's: 5 of 1 KiB, 4 MiB apart), which the hardware
+/// prefetchers do not follow from channel to channel: `paper`'s stem ran 1.05×, its 64 → 128
+/// 1.08× faster with the channel two ahead asked for.
+fn prefetch(src: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>, tx0: usize, cp: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        let columns = (4 * tx0).saturating_sub(1).min(w)..(4 * (tx0 + cp)).min(w);
+        for r in rows {
+            let Some(iy) = r.checked_sub(1).filter(|&iy| iy < h) else {
+                continue;
+            };
+            for c in columns.clone().step_by(16) {
+                // SAFETY: a prefetch reads nothing; the address lies inside the row anyway.
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(src.as_ptr().add(iy * w + c).cast()) };
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (src, h, w, rows, tx0, cp);
+}
+
+/// The four phases of one tile column: padded columns pc .. pc + 4 of `row` (input columns
+/// pc − 1 .., zero outside).
+#[inline]
+fn one(row: &[f32], pc: usize, out: [&mut f32; 4]) {
+    for (q, o) in out.into_iter().enumerate() {
+        *o = (pc + q)
+            .checked_sub(1)
+            .and_then(|ix| row.get(ix))
+            .copied()
+            .unwrap_or(0.0);
+    }
+}
+
+/// `out[q][k] = src[4k + q]` for k < 8, q < 4.
+///
+/// # Safety
+/// `src` holds 32 floats; each `out[q]` has room for 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn deinterleave4(src: *const f32, out: [*mut f32; 4]) {
+    use std::arch::x86_64::*;
+    let v = |i: usize| _mm256_loadu_ps(src.add(i * LANES));
+    let (v0, v1, v2, v3) = (v(0), v(1), v(2), v(3));
+    // Within each 128-bit half, a 4 × 4 transpose: tiles (0, 2, 4, 6 | 1, 3, 5, 7).
+    let t0 = _mm256_unpacklo_ps(v0, v1);
+    let t1 = _mm256_unpackhi_ps(v0, v1);
+    let t2 = _mm256_unpacklo_ps(v2, v3);
+    let t3 = _mm256_unpackhi_ps(v2, v3);
+    let q = [
+        _mm256_shuffle_ps::<0x44>(t0, t2),
+        _mm256_shuffle_ps::<0xEE>(t0, t2),
+        _mm256_shuffle_ps::<0x44>(t1, t3),
+        _mm256_shuffle_ps::<0xEE>(t1, t3),
+    ];
+    // Back to tiles 0 .. 7.
+    let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    for (o, q) in out.into_iter().zip(q) {
+        _mm256_storeu_ps(o, _mm256_permutevar8x32_ps(q, order));
+    }
+}
+
+/// `V[ξ][tx] = (Bᵀ d B)_ξ` of one input channel for the tiles of one tile row, eight at a
+/// time (`tp` of them, whole vectors), with Bᵀ d = [d0 − d2, d2, d4 − d2, d1, d3]; `V[ξ]` is
+/// `xi_stride` floats after `V[ξ − 1]`.
+///
+/// # Safety
+/// `lay` addresses the first of five laid-out rows of 4 phases of `cp` ≥ tp + 1 columns; `v`
+/// holds 24 × xi_stride + tp floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_transform(lay: *const f32, cp: usize, tp: usize, xi_stride: usize, v: *mut f32) {
+    use std::arch::x86_64::*;
+    let row = |i: usize| lay.add(i * 4 * cp);
+    for tv in (0..tp).step_by(LANES) {
+        // d(i, c): column c of the five of each tile, in row i.
+        let d = |i: usize, c: usize| {
+            let r = row(i);
+            if c < 4 {
+                _mm256_loadu_ps(r.add(c * cp + tv))
+            } else {
+                _mm256_loadu_ps(r.add(tv + 1))
+            }
+        };
+        for t in 0..5 {
+            // Row transform of column t: a(i) = (d_i Bᵀ)_t.
+            let a = |i: usize| match t {
+                0 => _mm256_sub_ps(d(i, 0), d(i, 2)),
+                1 => d(i, 2),
+                2 => _mm256_sub_ps(d(i, 4), d(i, 2)),
+                3 => d(i, 1),
+                _ => d(i, 3),
+            };
+            let (a0, a1, a2, a3, a4) = (a(0), a(1), a(2), a(3), a(4));
+            // Column transform: Bᵀ a.
+            let col = [_mm256_sub_ps(a0, a2), a2, _mm256_sub_ps(a4, a2), a1, a3];
+            for (s, c) in col.into_iter().enumerate() {
+                _mm256_storeu_ps(v.add((s * 5 + t) * xi_stride + tv), c);
+            }
+        }
+    }
+}
+
+/// `Y = Aᵀ M A` per tile of tile row `ty`, columns `tx0 .. tx0 + width`, then bias, residual
+/// and ReLU; writes output rows 2·ty and 2·ty + 1 (the second only if it exists) of every
+/// channel, at columns 2·tx0 .. 2·(tx0 + width) within the output's width.
+///
+/// # Safety
+/// `m` holds 25 blocks of `xi_stride` floats, each (coutp × tp) with tp ≥ width rounded up to
+/// whole vectors (the row's tiles start at `m`); the epilogue addresses one image's output (and
+/// residual) planes of `e.stride` = ho·wo floats each, `e.pixels` = wo wide.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn output_transform(
+    m: *const f32,
+    xi_stride: usize,
+    tp: usize,
+    tx0: usize,
+    width: usize,
+    ty: usize,
+    ho: usize,
+    e: Epilogue,
+) {
+    use std::arch::x86_64::*;
+    let wo = e.pixels;
+    for co in 0..e.channels {
+        let bias = _mm256_broadcast_ss(&*e.bias.add(co));
+        for tv in (0..width).step_by(LANES) {
+            let at = |xi: usize| _mm256_loadu_ps(m.add(xi * xi_stride + co * tp + tv));
+            // Aᵀ M: two rows of five.
+            let s: [[__m256; 5]; 2] = [
+                std::array::from_fn(|j| _mm256_add_ps(_mm256_add_ps(at(j), at(5 + j)), at(15 + j))),
+                std::array::from_fn(|j| {
+                    _mm256_add_ps(_mm256_add_ps(at(5 + j), at(10 + j)), at(20 + j))
+                }),
+            ];
+            // (Aᵀ M) A: two columns per row; tile k's outputs are columns 2k and 2k + 1.
+            let x0 = 2 * (tx0 + tv);
+            let valid = (wo - x0).min(2 * (width - tv)).min(2 * LANES);
+            for (a, sa) in s.iter().enumerate() {
+                let y = 2 * ty + a;
+                if y >= ho {
+                    break;
+                }
+                let left = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(sa[0], sa[1]), sa[3]), bias);
+                let right = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(sa[1], sa[2]), sa[4]), bias);
+                let lo = _mm256_unpacklo_ps(left, right);
+                let hi = _mm256_unpackhi_ps(left, right);
+                let halves = [
+                    _mm256_permute2f128_ps(lo, hi, 0x20),
+                    _mm256_permute2f128_ps(lo, hi, 0x31),
+                ];
+                for (k, out) in halves.into_iter().enumerate() {
+                    let first = k * LANES;
+                    if first >= valid {
+                        break;
+                    }
+                    let at = co * e.stride + y * wo + x0 + first;
+                    finish8(out, &e, at, (valid - first).min(LANES));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn input_transform(_: *const f32, _: usize, _: usize, _: usize, _: *mut f32) {
+    unreachable!("covers() is false off x86_64")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn output_transform(
+    _: *const f32,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: Epilogue,
+) {
+    unreachable!("covers() is false off x86_64")
+}
