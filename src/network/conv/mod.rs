@@ -715,10 +715,7 @@ fn sampled_1x1(packed: &PackedConv, call: Call, dst: SyncPtr, buf: &mut Vec<f32>
     buf.resize(call.n * packed.shape.cin * pixels, 0.0);
     let sample = |(d, src): (&mut [f32], &[f32])| {
         for (y, out) in d.chunks_exact_mut(wo).enumerate() {
-            let row = &src[2 * y * w..][..w];
-            for (o, v) in out.iter_mut().zip(row.iter().step_by(2)) {
-                *o = *v;
-            }
+            even_samples(&src[2 * y * w..][..w], out);
         }
     };
     // A small sampling runs on the calling thread: 64 → 96 at 40² (25,600 floats) took 0.052
@@ -743,6 +740,42 @@ fn sampled_1x1(packed: &PackedConv, call: Call, dst: SyncPtr, buf: &mut Vec<f32>
         ..call
     };
     direct(packed, shape, call, dst);
+}
+
+/// `out[x] = row[2x]` for every x of `out` (⌈row.len() / 2⌉ of them). Eight at a time where
+/// the CPU has AVX2: `default`'s 32 → 64 1×1 stride 2 at 80² took 0.086 ms against 0.090 with
+/// `step_by(2)`'s one value at a time, its 64 → 96 at 40² 0.052 against 0.054 (medians of 15
+/// interleaved runs of 1,001 and 2,001 calls).
+fn even_samples(row: &[f32], out: &mut [f32]) {
+    let mut x = 0;
+    #[cfg(target_arch = "x86_64")]
+    if winograd::avx2() {
+        let whole = (row.len() / (2 * LANES)).min(out.len() / LANES);
+        // SAFETY: the `whole` blocks read row[..16·whole] and write out[..8·whole].
+        unsafe { even_samples_avx2(row.as_ptr(), out.as_mut_ptr(), whole) };
+        x = whole * LANES;
+    }
+    for (o, v) in out[x..].iter_mut().zip(row[2 * x..].iter().step_by(2)) {
+        *o = *v;
+    }
+}
+
+/// `out[i] = src[2i]` for i < 8·blocks.
+///
+/// # Safety
+/// `src` holds 16·blocks floats, `out` 8·blocks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn even_samples_avx2(src: *const f32, out: *mut f32, blocks: usize) {
+    use std::arch::x86_64::*;
+    for b in 0..blocks {
+        let v0 = _mm256_loadu_ps(src.add(16 * b));
+        let v1 = _mm256_loadu_ps(src.add(16 * b + LANES));
+        // Samples 0, 1, 4, 5 | 2, 3, 6, 7, then the middle two 64-bit lanes swapped.
+        let evens = _mm256_shuffle_ps::<0x88>(v0, v1);
+        let ordered = _mm256_permute4x64_pd::<0xD8>(_mm256_castps_pd(evens));
+        _mm256_storeu_ps(out.add(LANES * b), _mm256_castpd_ps(ordered));
+    }
 }
 
 /// [`forward`] on the direct kernel, for any supported shape: `packed`'s weights as a layer of
