@@ -1817,6 +1817,9 @@ mod tests {
 
     #[test]
     fn the_strided_kernel_matches_the_direct_kernel() {
+        if !winograd::avx2() {
+            return; // the direct kernel runs these shapes anyway
+        }
         let strided_kernel = |packed: &PackedConv, call: Call, out: SyncPtr| {
             let weights = strided::StridedWeights::new(packed);
             strided::forward(packed, &weights, call, out);
@@ -1842,19 +1845,22 @@ mod tests {
                 stride: 2,
                 pad: 1,
             };
-            if !strided::covers(&shape) {
-                return; // no AVX2 here: the direct kernel runs these shapes anyway
-            }
             against_direct_on(strided_kernel, shape, n, h, w, 1300 + i as u64, 1e-5, i);
         }
         let plan = |cin, cout, h: usize, w: usize| {
             let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
             strided::tasks(1, th, tw, cin, cout, 2)
         };
-        // The wide row above: four pieces of 72 tiles (258 in all), eight passes of 20.
+        // The wide row above: four pieces of 72 tiles (258 in all), four passes of 40.
         let wide = plan(160, 32, 10, 1030);
         assert_eq!((wide.rows, wide.columns, wide.pieces), (1, 72, 4));
-        assert_eq!(wide.pass, 20);
+        assert_eq!(wide.pass, 40);
+        // 256 output channels: pieces of 16 tiles, not of the 8 that PRODUCT_BYTES allows.
+        assert_eq!(plan(128, 256, 128, 128).columns, 16);
+        // A small map: rows of tiles end to end, in one pass.
+        let small = plan(64, 64, 40, 40);
+        assert_eq!((small.columns, small.pieces, small.pass), (10, 1, 64));
+        assert!(small.rows > 1);
         // `default`'s 24 → 32 at 160² stays on the direct kernel, `paper`'s layers do not,
         // and rows that are not whole tiles go to the channel kernel first.
         let shape = |cin, cout| ConvShape {

@@ -111,8 +111,9 @@ const PRODUCT_BYTES: usize = 256 * 1024;
 const PREFETCH: usize = 2;
 
 /// Bytes of the transformed input of one pass over input channels (25 × channels × columns):
-/// the passes' products add up in the task's M, and each pass's V stays in L2 beside them.
-const INPUT_BYTES: usize = 160 * 1024;
+/// the passes' products add up in the task's M, and each pass's V stays near L2 beside them
+/// (the `paper` stem ran 0.90–0.94× the time with passes of 320 KiB as of 160, in five pairs).
+const INPUT_BYTES: usize = 320 * 1024;
 
 /// How a call's tiles are shared out: `rows` rows of tiles per task, or pieces of `columns`
 /// tiles of one row (`pieces` of them a row); and `pass` input channels a pass.
@@ -135,7 +136,10 @@ pub(super) fn tasks(
     threads: usize,
 ) -> Tasks {
     let bytes = |channels: usize| POINTS * channels * std::mem::size_of::<f32>();
-    let most = (PRODUCT_BYTES / bytes(coutp) / LANES * LANES).max(LANES);
+    // At least a register tile's 16 columns: 128 → 256 at 128² ran 0.85× the time with 16
+    // columns a task as with the 8 that PRODUCT_BYTES alone allows (each weight loaded for
+    // one vector of products instead of two).
+    let most = (PRODUCT_BYTES / bytes(coutp) / LANES * LANES).max(2 * LANES);
     let (rows, columns, pieces) = if whole_vectors(tw) <= most {
         let rows = rows_per_task(images, th, tw, bytes(coutp), PRODUCT_BYTES, threads);
         (rows, tw, 1)
