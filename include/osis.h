@@ -213,11 +213,17 @@ typedef struct {
   /**
    * The fragment absorption's contact: the share of the thing's points (in [0, 1]) that
    * must touch the unknown instance. Negative: the model's setting (0 where `absorb_ratio`
-   * sets an absorption on a model without one). Refused where there is no absorption. The
-   * last field so far: a struct from an older header, which ends before a field, is still
-   * accepted (the fields it lacks take their defaults).
+   * sets an absorption on a model without one). Refused where there is no absorption.
    */
   double absorb_contact;
+  /**
+   * The noise attach (not in the paper): an unknown point that DBSCAN leaves as noise joins
+   * the cluster of its nearest clustered point in 3D, where that lies within this radius
+   * (m, > 0). 0: none, as in the paper. Negative: the model's setting. The last field so
+   * far: a struct from an older header, which ends before a field, is still accepted (the
+   * fields it lacks take their defaults).
+   */
+  double noise_attach;
 } osis_options;
 
 /**

@@ -157,13 +157,15 @@ impl Dbscan {
         min_points: usize,
     ) -> Result<&[i32]> {
         self.run_with_borders(features, &[], dim, eps, min_points)
+            .map(|l| &*l)
     }
 
     /// Cluster `features` (`n × dim`) as [`Self::run`] does, then give each of the points
     /// `border_only` (`m × dim`) the label a border point would get: the lowest-numbered
     /// cluster with a core point within eps, or noise. Those points never count in a
     /// neighbourhood and are never core, so they cannot join two clusters. Returns n + m
-    /// labels: `features`' in their order, then `border_only`'s.
+    /// labels: `features`' in their order, then `border_only`'s (theirs to change, as the noise
+    /// attach does; valid until the next call).
     pub fn run_with_borders(
         &mut self,
         features: &[f32],
@@ -171,7 +173,7 @@ impl Dbscan {
         dim: usize,
         eps: f32,
         min_points: usize,
-    ) -> Result<&[i32]> {
+    ) -> Result<&mut [i32]> {
         check(features, dim, eps, min_points)?;
         check(border_only, dim, eps, min_points).map_err(|e| match e {
             Error::InvalidArgument(m) => Error::InvalidArgument(format!("border-only points: {m}")),
@@ -184,7 +186,7 @@ impl Dbscan {
         self.labels.clear();
         if n == 0 {
             self.labels.resize(m, NOISE);
-            return Ok(&self.labels);
+            return Ok(&mut self.labels);
         }
         self.sort(features, dim, eps);
         self.find_runs();
@@ -198,7 +200,7 @@ impl Dbscan {
             self.labels[i as usize] = self.sorted_labels[pos].load(Relaxed);
         }
         self.attach_border_only(border_only, dim, eps * eps);
-        Ok(&self.labels)
+        Ok(&mut self.labels)
     }
 
     /// Bucket the points into cells of side eps / REACH over three of their coordinates.

@@ -100,6 +100,11 @@ pub struct InferenceConfig {
     /// (whose data has every kind of ground as a known stuff class).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_removal: Option<f32>,
+    /// The noise attach (not in the paper): where set, an unknown point that DBSCAN leaves as
+    /// noise joins the cluster of its nearest clustered point in 3D, where that lies within
+    /// this radius (m); see [`crate::attach`]. None: noise stays noise, as in the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_attach: Option<f32>,
     /// Fragment absorption (not in the paper): where set, a known-thing instance that touches
     /// a larger unknown instance joins it (see [`Absorption`]). None: as in the paper.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -294,6 +299,9 @@ impl InferenceConfig {
         {
             return bad(format!("ground_removal must be finite and ≥ 0, got {h}"));
         }
+        if let Some(r) = self.noise_attach.filter(|r| !(r.is_finite() && *r > 0.0)) {
+            return bad(format!("noise_attach must be finite and > 0, got {r}"));
+        }
         if let Some(a) = &self.absorption {
             if !(a.min_ratio.is_finite() && a.min_ratio >= 0.0) {
                 return bad(format!(
@@ -439,6 +447,7 @@ impl ModelConfig {
                 thing_box_margin: None,
                 ground_gate: None,
                 ground_removal: None,
+                noise_attach: None,
                 absorption: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
@@ -484,6 +493,7 @@ impl ModelConfig {
                 thing_box_margin: None,
                 ground_gate: None,
                 ground_removal: None,
+                noise_attach: None,
                 absorption: None,
                 beta: 0.5,
                 dbscan_eps: 0.5,
@@ -525,6 +535,7 @@ impl ModelConfig {
                 thing_box_margin: None,
                 ground_gate: None,
                 ground_removal: None,
+                noise_attach: None,
                 absorption: None,
                 beta: 0.5,
                 dbscan_eps: 0.8,
@@ -790,6 +801,21 @@ mod tests {
             c.inference.ground_removal = Some(bad);
             let e = c.validate().unwrap_err().to_string();
             assert!(e.contains("ground_removal"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_noise_attach_is_a_radius() {
+        let mut c = ModelConfig::default_preset();
+        // Files written before the field existed have none.
+        assert!(!c.to_json().contains("noise_attach"));
+        c.inference.noise_attach = Some(0.2);
+        c.validate().unwrap();
+        assert_eq!(ModelConfig::from_json(&c.to_json()).unwrap(), c);
+        for bad in [0.0, -0.1, f32::NAN, f32::INFINITY] {
+            c.inference.noise_attach = Some(bad);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("noise_attach"), "{e}");
         }
     }
 

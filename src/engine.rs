@@ -10,6 +10,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::associate::{associate, Assignment, Association, BoxGate, GroundCheck, ThingSet};
+use crate::attach::attach_noise;
 use crate::bev;
 use crate::cluster::{Dbscan, NOISE};
 use crate::config::{ClassKind, InferenceConfig, ModelConfig};
@@ -512,13 +513,18 @@ impl Session {
             },
             || assemble_things(cfg, newest.num_input, &fr.pts, &fr.idx, &anchors, &fr.assoc),
         );
+        let labels = labels?;
+        if let Some(radius) = inf.noise_attach {
+            let at: Vec<[f32; 3]> = fr.unknown.iter().map(|&i| fr.pts[i as usize]).collect();
+            attach_noise(labels, &at, radius);
+        }
         add_unknown_instances(
             &mut seg,
             &fr.pts,
             &fr.idx,
             &fr.assoc,
             &fr.unknown,
-            labels?,
+            labels,
             inf.min_unknown_points,
             &mut self.clusters,
         );

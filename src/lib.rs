@@ -51,6 +51,7 @@ pub mod decode;
 pub mod associate;
 pub mod ground;
 
+pub mod attach;
 pub mod cluster;
 pub mod fragments;
 

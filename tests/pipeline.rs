@@ -367,3 +367,70 @@ fn fragment_absorption_moves_things_into_the_unknown_instance_they_touch() {
         (base.class_ids, base.instance_ids, base.instances)
     );
 }
+
+#[test]
+fn noise_attach_gives_noise_near_a_cluster_that_cluster() {
+    let shipped =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/osis-default.safetensors");
+    let m = Arc::new(Model::load(shipped).unwrap());
+    let cloud = io::read_sweep(real("kitti_000008.bin")).unwrap();
+    let radius = 0.15f32;
+    // Every cluster an instance and no absorption, so that the instances are DBSCAN's
+    // clusters, numbered alike in both runs.
+    let segment = |attach| {
+        let mut s = Session::new(m.clone());
+        let mut inf = m.config().inference.clone();
+        inf.noise_attach = attach;
+        inf.absorption = None;
+        inf.min_unknown_points = 1;
+        s.set_inference(inf).unwrap();
+        s.push_sweep(&cloud.data, cloud.stride, 0, None).unwrap();
+        s.segment().unwrap()
+    };
+    let (base, with) = (segment(None), segment(Some(radius)));
+    assert_eq!(base.class_ids, with.class_ids, "only instances change");
+    let at = |i: usize| &cloud.data[i * cloud.stride..i * cloud.stride + 3];
+    let d2 = |a: &[f32], b: &[f32]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>();
+    let unknown: Vec<usize> = (0..base.class_ids.len())
+        .filter(|&i| base.class_ids[i] == CLASS_UNKNOWN)
+        .collect();
+    let clustered: Vec<usize> = unknown
+        .iter()
+        .copied()
+        .filter(|&i| base.instance_ids[i] != 0)
+        .collect();
+    let mut attached = 0;
+    for &i in &unknown {
+        let (b, a) = (base.instance_ids[i], with.instance_ids[i]);
+        if b != 0 {
+            assert_eq!(a, b, "point {i}: a clustered point keeps its cluster");
+            continue;
+        }
+        // The nearest point clustered before, and the nearest of the cluster it joined.
+        let nearest = clustered
+            .iter()
+            .map(|&j| d2(at(i), at(j)))
+            .fold(f32::INFINITY, f32::min);
+        if a == 0 {
+            assert!(
+                nearest > radius * radius,
+                "point {i} stayed noise beside a cluster"
+            );
+            continue;
+        }
+        attached += 1;
+        let to_own = clustered
+            .iter()
+            .filter(|&&j| base.instance_ids[j] == a)
+            .map(|&j| d2(at(i), at(j)))
+            .fold(f32::INFINITY, f32::min);
+        assert!(nearest <= radius * radius, "point {i} joined from afar");
+        assert_eq!(
+            to_own, nearest,
+            "point {i} joined another cluster than its nearest"
+        );
+    }
+    assert!(attached > 0, "the sweep has noise beside its clusters");
+    let sizes = |s: &osis::Segmentation| s.instances.iter().map(|i| i.num_points).sum::<u32>();
+    assert_eq!(sizes(&with), sizes(&base) + attached);
+}

@@ -135,6 +135,11 @@ struct GroundArgs {
     /// `off` for none, as in the paper (methods that use the model).
     #[arg(long, value_parser = parse_or_off)]
     ground_removal: Option<OrOff>,
+    /// Override the noise attach: an unknown point that DBSCAN leaves as noise joins the
+    /// cluster of its nearest clustered point (3D) within this radius (m); `off` for none, as
+    /// in the paper (methods that use the model).
+    #[arg(long, value_parser = parse_or_off)]
+    noise_attach: Option<OrOff>,
 }
 
 impl GroundArgs {
@@ -230,6 +235,7 @@ pub fn run_predict(args: PredictArgs) -> osis::Result<()> {
         thing_box_margin: args.box_margin.map(|m| m.0),
         ground_gate: args.ground.gate(model.as_deref())?,
         ground_removal: args.ground.ground_removal.map(|m| m.0),
+        noise_attach: args.ground.noise_attach.map(|m| m.0),
         absorption: args.absorb.absorption(model.as_deref())?,
     };
     let r = predict(&ds, model, &method, &overrides, &args.out)?;
@@ -321,6 +327,7 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
         thing_box_margin: args.box_margin.map(|m| m.0),
         ground_gate: args.ground.gate(Some(&model))?,
         ground_removal: args.ground.ground_removal.map(|m| m.0),
+        noise_attach: args.ground.noise_attach.map(|m| m.0),
         absorption: args.absorb.absorption(Some(&model))?,
         ..Overrides::default()
     };
@@ -412,6 +419,10 @@ pub fn run_tune(args: TuneArgs) -> osis::Result<()> {
     match report.ground_removal {
         Some(h) => println!("ground removal: unknown points less than {h} m above the ground"),
         None => println!("ground removal: off"),
+    }
+    match report.noise_attach {
+        Some(r) => println!("noise attach: within {r} m of a clustered point"),
+        None => println!("noise attach: off"),
     }
     match report.absorption {
         Some(a) => println!(

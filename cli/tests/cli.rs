@@ -326,4 +326,20 @@ fn tune_writes_per_class_thresholds_from_the_grid() {
         let err = String::from_utf8_lossy(&bad.stderr);
         assert!(err.contains(says), "{args:?}: {err}");
     }
+
+    // The noise attach too; a radius of 0 is refused by name.
+    let run = tune("0,1", &["--noise-attach", "0.15"]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let t = osis::Weights::from_file(&tuned).unwrap();
+    assert_eq!(t.config.inference.noise_attach, Some(0.15));
+    let record: serde_json::Value = serde_json::from_str(&t.metadata["osis.tuning"]).unwrap();
+    assert_eq!(record["report"]["noise_attach"], serde_json::json!(0.15));
+    let bad = tune("0,1", &["--noise-attach", "0"]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("noise_attach"), "{err}");
 }

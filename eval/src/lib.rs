@@ -8,6 +8,7 @@ pub mod tune;
 use std::path::Path;
 use std::sync::Arc;
 
+use osis::attach::attach_noise;
 use osis::config::{Absorption, GroundGate, InferenceConfig};
 use osis::dataset::{Dataset, Group};
 use osis::ground::{Floor, GroundGrid};
@@ -207,7 +208,7 @@ fn oracle(
         }
     }
     rest.extend(rest_low);
-    let labels = Dbscan::default()
+    let mut labels = Dbscan::default()
         .run_with_borders(
             &feats,
             &feats_low,
@@ -216,6 +217,12 @@ fn oracle(
             inf.dbscan_min_points,
         )?
         .to_vec();
+    // And its noise attach.
+    if let Some(radius) = inf.noise_attach {
+        let xyz: Vec<[f32; 3]> = cloud.xyz().collect();
+        let at: Vec<[f32; 3]> = rest.iter().map(|&i| xyz[i]).collect();
+        attach_noise(&mut labels, &at, radius);
+    }
     let mut sizes = std::collections::HashMap::new();
     for &l in &labels {
         *sizes.entry(l).or_insert(0usize) += 1;
@@ -258,6 +265,8 @@ pub struct Overrides {
     pub ground_gate: Option<Option<GroundGate>>,
     /// The ground removal's height (Some(None): none).
     pub ground_removal: Option<Option<f32>>,
+    /// The noise attach's radius (Some(None): none).
+    pub noise_attach: Option<Option<f32>>,
     /// The fragment absorption (Some(None): none).
     pub absorption: Option<Option<Absorption>>,
 }
@@ -291,6 +300,9 @@ impl Overrides {
         }
         if let Some(h) = self.ground_removal {
             inf.ground_removal = h;
+        }
+        if let Some(r) = self.noise_attach {
+            inf.noise_attach = r;
         }
         if let Some(a) = self.absorption {
             inf.absorption = a;
@@ -565,6 +577,7 @@ mod tests {
                 unknown_clearance: None,
             })),
             ground_removal: Some(Some(0.25)),
+            noise_attach: Some(Some(0.2)),
             absorption: Some(Some(Absorption {
                 min_ratio: 0.05,
                 min_contact: 0.1,
@@ -583,6 +596,7 @@ mod tests {
         assert_eq!(per_class.thresholds(3), [0.5, 0.6, 0.1]);
         assert_eq!(inf.ground_gate.as_ref().map(|g| g.max_height), Some(0.1));
         assert_eq!(inf.ground_removal, Some(0.25));
+        assert_eq!(inf.noise_attach, Some(0.2));
         assert_eq!(inf.absorption, o.absorption.unwrap());
         assert_eq!(
             (
@@ -611,6 +625,11 @@ mod tests {
             ..Overrides::default()
         };
         assert_eq!(off.apply(inf.clone()).ground_removal, None);
+        let off = Overrides {
+            noise_attach: Some(None),
+            ..Overrides::default()
+        };
+        assert_eq!(off.apply(inf.clone()).noise_attach, None);
         let off = Overrides {
             absorption: Some(None),
             ..Overrides::default()
@@ -667,6 +686,13 @@ mod tests {
                     ..Overrides::default()
                 },
                 "ground_removal",
+            ),
+            (
+                Overrides {
+                    noise_attach: Some(Some(0.0)),
+                    ..Overrides::default()
+                },
+                "noise_attach",
             ),
         ] {
             let e = bad.apply(base.clone()).validate().unwrap_err().to_string();

@@ -46,6 +46,9 @@ pub struct TuneReport {
     /// The ground removal's height while tuning (None: none).
     #[serde(serialize_with = "shortest_opt")]
     pub ground_removal: Option<f32>,
+    /// The noise attach's radius while tuning (None: none).
+    #[serde(serialize_with = "shortest_opt")]
+    pub noise_attach: Option<f32>,
     /// The fragment absorption while tuning (None: none).
     #[serde(serialize_with = "shortest_absorption")]
     pub absorption: Option<Absorption>,
@@ -270,6 +273,7 @@ pub fn tune_thresholds(
         thing_box_margin: tuned.thing_box_margin,
         ground_gate: tuned.ground_gate.clone(),
         ground_removal: tuned.ground_removal,
+        noise_attach: tuned.noise_attach,
         absorption: tuned.absorption,
         joint,
     })

@@ -78,10 +78,14 @@ pub struct osis_options {
     pub absorb_gap: f64,
     /// The fragment absorption's contact: the share of the thing's points (in [0, 1]) that
     /// must touch the unknown instance. Negative: the model's setting (0 where `absorb_ratio`
-    /// sets an absorption on a model without one). Refused where there is no absorption. The
-    /// last field so far: a struct from an older header, which ends before a field, is still
-    /// accepted (the fields it lacks take their defaults).
+    /// sets an absorption on a model without one). Refused where there is no absorption.
     pub absorb_contact: f64,
+    /// The noise attach (not in the paper): an unknown point that DBSCAN leaves as noise joins
+    /// the cluster of its nearest clustered point in 3D, where that lies within this radius
+    /// (m, > 0). 0: none, as in the paper. Negative: the model's setting. The last field so
+    /// far: a struct from an older header, which ends before a field, is still accepted (the
+    /// fields it lacks take their defaults).
+    pub noise_attach: f64,
 }
 
 /// Size of the first published options struct (the fields before `threads`).
@@ -140,6 +144,7 @@ const DEFAULT_OPTIONS: osis_options = osis_options {
     absorb_ratio: -1.0,
     absorb_gap: -1.0,
     absorb_contact: -1.0,
+    noise_attach: -1.0,
 };
 
 /// Size of the options struct before `thing_box_margin` (the one with `threads` last).
@@ -160,6 +165,9 @@ const OPTIONS_V0_6_SIZE: usize = std::mem::offset_of!(osis_options, unknown_clea
 /// Size of the options struct before `absorb_ratio` (the one with `unknown_clearance` last).
 #[cfg(test)]
 const OPTIONS_V0_7_SIZE: usize = std::mem::offset_of!(osis_options, absorb_ratio);
+/// Size of the options struct before `noise_attach` (the one with `absorb_contact` last).
+#[cfg(test)]
+const OPTIONS_V0_8_SIZE: usize = std::mem::offset_of!(osis_options, noise_attach);
 
 /// Fill `out` with the defaults (every field "use the model's default"). NULL is a no-op.
 #[no_mangle]
@@ -263,6 +271,11 @@ fn apply_options(model: &Model, options: *const osis_options) -> Result<EngineOp
     let v = o.ground_removal;
     if v.is_nan() || v >= 0.0 {
         inf.ground_removal = (v != 0.0).then_some(v as f32);
+    }
+    // The noise attach: as the ground removal.
+    let v = o.noise_attach;
+    if v.is_nan() || v >= 0.0 {
+        inf.noise_attach = (v != 0.0).then_some(v as f32);
     }
     // The gate's clearances: a height, 0 for none, negative for the model's; refused without
     // a gate of the model's.
@@ -712,6 +725,7 @@ mod tests {
             unknown_clearance: Some(0.02),
         });
         cfg.inference.ground_removal = Some(0.25);
+        cfg.inference.noise_attach = Some(0.15);
         let m = Model::from_weights(&crate::weights::Weights::random(&cfg, 1).unwrap()).unwrap();
         let mut o = std::mem::MaybeUninit::<osis_options>::uninit();
         unsafe { osis_options_default(o.as_mut_ptr()) };
@@ -808,6 +822,22 @@ mod tests {
         assert_eq!(removal(&o), Some(0.25));
         o.struct_size = std::mem::size_of::<osis_options>();
         o.ground_removal = -1.0;
+        // The noise attach: a radius, none (0), or the model's (negative); NaN, ∞ and a
+        // float's overflow refused by name; the struct before it keeps the model's.
+        let attach = |o: &osis_options| apply_options(&m, o).unwrap().inference.noise_attach;
+        for (v, want) in [(0.3, Some(0.3)), (0.0, None), (-1.0, Some(0.15))] {
+            o.noise_attach = v;
+            assert_eq!(attach(&o), want, "{v}");
+        }
+        for bad in [f64::NAN, f64::INFINITY, 1e300] {
+            o.noise_attach = bad;
+            assert!(refused(&m, &o, "noise_attach"));
+        }
+        o.noise_attach = 0.0;
+        o.struct_size = OPTIONS_V0_8_SIZE;
+        assert_eq!(attach(&o), Some(0.15));
+        o.struct_size = std::mem::size_of::<osis_options>();
+        o.noise_attach = -1.0;
         // The gate's clearances: a height, none (0), or the model's (negative); refused by name
         // when bad, or on a model without a ground gate; the struct before each keeps the
         // model's.

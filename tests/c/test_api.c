@@ -183,6 +183,9 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.ground_removal = INFINITY; /* a height, or 0 for none */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "ground_removal");
     osis_options_default(&o);
+    o.noise_attach = INFINITY; /* a radius, or 0 for none */
+    CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "noise_attach");
+    osis_options_default(&o);
     o.absorb_ratio = 0.3; /* this model has no fragment absorption: a ratio needs a gap */
     CHECK_ERR(osis_create(weights, &o, &e2), OSIS_ERR_INVALID_ARGUMENT, "absorb_gap");
     o.absorb_gap = 0.0; /* a gap must be > 0 */
@@ -195,6 +198,7 @@ static void test_bad_inputs(osis_engine *e, const char *weights) {
     o.thing_box_margin = INFINITY; /* no box gate, as in the paper */
     o.ground_height = INFINITY;    /* no ground gate */
     o.ground_removal = 0.25;       /* unknown points within 0.25 m of the ground join no cluster alone */
+    o.noise_attach = 0.15;         /* noise within 0.15 m of a clustered point joins its cluster */
     CHECK(osis_create(weights, &o, &e2) == OSIS_OK);
     osis_free(e2);
     /* an older header's struct ends before `threads` and is still accepted */

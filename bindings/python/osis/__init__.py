@@ -64,6 +64,7 @@ class _Options(ctypes.Structure):
         ("absorb_ratio", ctypes.c_double),
         ("absorb_gap", ctypes.c_double),
         ("absorb_contact", ctypes.c_double),
+        ("noise_attach", ctypes.c_double),
     ]
 
 

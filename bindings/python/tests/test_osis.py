@@ -80,6 +80,12 @@ def test_bad_input_raises_with_code_and_engine_survives():
     with pytest.raises(osis.OsisError) as e:
         osis.Engine(WEIGHTS, ground_removal=float("inf"))
     assert "ground_removal" in e.value.message
+    # The noise attach: a radius, or 0 for none; an infinite one is refused by name.
+    osis.Engine(WEIGHTS, noise_attach=0.15)
+    osis.Engine(WEIGHTS, noise_attach=0.0)
+    with pytest.raises(osis.OsisError) as e:
+        osis.Engine(WEIGHTS, noise_attach=float("inf"))
+    assert "noise_attach" in e.value.message
     # The thing clearance is the ground gate's: refused on a model without one; 0 is none.
     with pytest.raises(osis.OsisError) as e:
         osis.Engine(WEIGHTS, thing_clearance=0.05)
@@ -110,7 +116,8 @@ def test_the_options_struct_is_the_librarys():
     o = osis._default_options()
     assert o.struct_size == osis.ctypes.sizeof(osis._Options)
     assert (o.thing_box_margin, o.ground_height, o.ground_removal, o.thing_clearance,
-            o.unknown_clearance, o.absorb_ratio, o.absorb_gap, o.absorb_contact) == (-1.0,) * 8
+            o.unknown_clearance, o.absorb_ratio, o.absorb_gap, o.absorb_contact,
+            o.noise_attach) == (-1.0,) * 9
 
 
 def test_dbscan_matches_a_numpy_reference():
