@@ -10,7 +10,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::associate::{associate, Assignment, Association, BoxGate, GroundCheck, ThingSet};
-use crate::attach::attach_noise;
+use crate::attach::NoiseAttach;
 use crate::bev;
 use crate::cluster::{Dbscan, NOISE};
 use crate::config::{ClassKind, InferenceConfig, ModelConfig};
@@ -193,6 +193,8 @@ pub struct Session {
     dbscan: Dbscan,
     /// DBSCAN's clusters as member lists, reused from frame to frame.
     clusters: Clusters,
+    /// The noise attach's grid, reused from frame to frame.
+    attach: NoiseAttach,
     /// The per-point buffers of `segment`, reused from frame to frame.
     frame: Frame,
     /// The network's maps and outputs, reused from frame to frame.
@@ -212,6 +214,7 @@ impl Session {
             keep_embeddings: false,
             dbscan: Dbscan::default(),
             clusters: Clusters::default(),
+            attach: NoiseAttach::default(),
             frame: Frame::default(),
             ws: Workspace::default(),
             pool: None,
@@ -515,8 +518,9 @@ impl Session {
         );
         let labels = labels?;
         if let Some(radius) = inf.noise_attach {
-            let at: Vec<[f32; 3]> = fr.unknown.iter().map(|&i| fr.pts[i as usize]).collect();
-            attach_noise(labels, &at, radius);
+            let (pts, unknown) = (&fr.pts, &fr.unknown);
+            self.attach
+                .run(labels, |k| pts[unknown[k] as usize], radius);
         }
         add_unknown_instances(
             &mut seg,

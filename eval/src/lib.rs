@@ -8,7 +8,7 @@ pub mod tune;
 use std::path::Path;
 use std::sync::Arc;
 
-use osis::attach::attach_noise;
+use osis::attach::NoiseAttach;
 use osis::config::{Absorption, GroundGate, InferenceConfig};
 use osis::dataset::{Dataset, Group};
 use osis::ground::{Floor, GroundGrid};
@@ -220,8 +220,7 @@ fn oracle(
     // And its noise attach.
     if let Some(radius) = inf.noise_attach {
         let xyz: Vec<[f32; 3]> = cloud.xyz().collect();
-        let at: Vec<[f32; 3]> = rest.iter().map(|&i| xyz[i]).collect();
-        attach_noise(&mut labels, &at, radius);
+        NoiseAttach::default().run(&mut labels, |k| xyz[rest[k]], radius);
     }
     let mut sizes = std::collections::HashMap::new();
     for &l in &labels {
