@@ -32,7 +32,7 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
-use super::finish8;
+use super::winograd::store_pairs;
 use super::winograd::{
     padded_channels, point_weights, products, rows_per_task, stride, PointWeights,
 };
@@ -498,20 +498,7 @@ unsafe fn output_transform(
                 }
                 let left = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(sa[0], sa[1]), sa[3]), bias);
                 let right = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(sa[1], sa[2]), sa[4]), bias);
-                let lo = _mm256_unpacklo_ps(left, right);
-                let hi = _mm256_unpackhi_ps(left, right);
-                let halves = [
-                    _mm256_permute2f128_ps(lo, hi, 0x20),
-                    _mm256_permute2f128_ps(lo, hi, 0x31),
-                ];
-                for (k, out) in halves.into_iter().enumerate() {
-                    let first = k * LANES;
-                    if first >= valid {
-                        break;
-                    }
-                    let at = co * e.stride + y * wo + x0 + first;
-                    finish8(out, &e, at, (valid - first).min(LANES));
-                }
+                store_pairs(left, right, &e, co * e.stride + y * wo + x0, valid);
             }
         }
     }

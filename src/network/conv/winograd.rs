@@ -462,22 +462,41 @@ unsafe fn output_transform(
                 }
                 let left = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(sa[0], sa[1]), sa[2]), bias);
                 let right = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(sa[1], sa[2]), sa[3]), bias);
-                let lo = _mm256_unpacklo_ps(left, right);
-                let hi = _mm256_unpackhi_ps(left, right);
-                let halves = [
-                    _mm256_permute2f128_ps(lo, hi, 0x20),
-                    _mm256_permute2f128_ps(lo, hi, 0x31),
-                ];
-                for (k, out) in halves.into_iter().enumerate() {
-                    let first = k * LANES;
-                    if first >= valid {
-                        break;
-                    }
-                    let at = co * e.stride + y * w + x0 + first;
-                    finish8(out, &e, at, (valid - first).min(LANES));
-                }
+                store_pairs(left, right, &e, co * e.stride + y * w + x0, valid);
             }
         }
+    }
+}
+
+/// Eight tiles' two output columns, `left` (column 2k of tile k) and `right` (2k + 1),
+/// interleaved to 16 consecutive pixels and stored through the epilogue from `at`: the first
+/// `valid` of them (≥ 1).
+///
+/// # Safety
+/// The epilogue's pointers must hold `valid` floats from `at`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn store_pairs(
+    left: std::arch::x86_64::__m256,
+    right: std::arch::x86_64::__m256,
+    e: &Epilogue,
+    at: usize,
+    valid: usize,
+) {
+    use std::arch::x86_64::*;
+    let lo = _mm256_unpacklo_ps(left, right);
+    let hi = _mm256_unpackhi_ps(left, right);
+    let halves = [
+        _mm256_permute2f128_ps(lo, hi, 0x20),
+        _mm256_permute2f128_ps(lo, hi, 0x31),
+    ];
+    for (k, out) in halves.into_iter().enumerate() {
+        let first = k * LANES;
+        if first >= valid {
+            break;
+        }
+        finish8(out, e, at + first, (valid - first).min(LANES));
     }
 }
 
