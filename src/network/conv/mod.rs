@@ -377,6 +377,35 @@ struct Epilogue {
     relu: bool,
 }
 
+impl Epilogue {
+    /// The epilogue over the whole output of image `img` of a call (`cout` planes of `ho × wo`,
+    /// written at `dst`, with the call's residual, if any, of the same shape), every channel's
+    /// bias from `bias`.
+    ///
+    /// # Safety
+    /// `dst` (and `residual`) must hold at least `img + 1` images of the output's shape.
+    unsafe fn image(
+        dst: SyncPtr,
+        residual: Option<&[f32]>,
+        img: usize,
+        (cout, ho, wo): (usize, usize, usize),
+        bias: &[f32],
+        relu: bool,
+    ) -> Self {
+        let at = img * cout * ho * wo;
+        Self {
+            // SAFETY: the caller's.
+            out: unsafe { dst.get().add(at) },
+            residual: residual.map_or(std::ptr::null(), |r| r[at..].as_ptr()),
+            bias: bias.as_ptr(),
+            stride: ho * wo,
+            channels: cout,
+            pixels: wo,
+            relu,
+        }
+    }
+}
+
 /// One register tile: the `J` output channels of one block × `V·8` pixels of one row, whose
 /// first prepared input (phase 0, first tap row) is at `src`; results through the epilogue.
 ///

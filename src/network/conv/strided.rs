@@ -179,7 +179,6 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
     let per_image = th.div_ceil(plan.rows) * plan.pieces;
     // Laid-out columns per phase: tile tx's last column is phase 0 of tile tx + 1.
     let cp = whole_vectors(plan.columns) + 1;
-    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     (0..n * per_image).into_par_iter().for_each(|unit| {
         let (img, rest) = (unit / per_image, unit % per_image);
         let (ty0, tx0) = (
@@ -254,21 +253,10 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                     }
                 }
             }
-            let e = Epilogue {
-                // SAFETY: image img's output (and residual) planes; this task writes only
-                // output rows 2·ty0 .. 2·(ty0 + mine), columns 2·tx0 .. 2·(tx0 + width).
-                out: unsafe { dst.get().add(img * cout * ho * wo) },
-                residual: if res == 0 {
-                    std::ptr::null()
-                } else {
-                    unsafe { (res as *const f32).add(img * cout * ho * wo) }
-                },
-                bias: packed.bias.as_ptr(),
-                stride: ho * wo,
-                channels: cout,
-                pixels: wo,
-                relu,
-            };
+            // SAFETY: image img's output (and residual) planes; this task writes only
+            // output rows 2·ty0 .. 2·(ty0 + mine), columns 2·tx0 .. 2·(tx0 + width).
+            let e =
+                unsafe { Epilogue::image(dst, residual, img, (cout, ho, wo), &packed.bias, relu) };
             for r in 0..mine {
                 // SAFETY: row r's products are columns r·width .. of every ξ's block of m,
                 // whole vectors of them within stride; the epilogue covers the image.

@@ -191,7 +191,6 @@ pub(super) fn forward(
     let src: &[f32] = scratch;
     let blocks = &packed.blocks;
     let coutp = padded_channels(blocks);
-    let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
     // A task's rows of tiles lie end to end in its buffers: row r's tiles at columns r·tw ..,
     // each row transformed in whole vectors, whose padding the next row overwrites. `stride`
     // columns hold the last row's padding too.
@@ -212,21 +211,10 @@ pub(super) fn forward(
             let (vx, mx) = (plane_len(cin * stride), plane_len(coutp * stride));
             v.resize(16 * vx, 0.0);
             m.resize(16 * mx, 0.0);
-            let e = Epilogue {
-                // SAFETY: image img's output (and residual) planes; this task writes only rows
-                // 2·ty0 .. 2·(ty0 + mine) of them.
-                out: unsafe { dst.get().add(img * cout * h * w) },
-                residual: if res == 0 {
-                    std::ptr::null()
-                } else {
-                    unsafe { (res as *const f32).add(img * cout * h * w) }
-                },
-                bias: packed.bias.as_ptr(),
-                stride: h * w,
-                channels: cout,
-                pixels: w,
-                relu,
-            };
+            // SAFETY: image img's output (and residual) planes; this task writes only rows
+            // 2·ty0 .. 2·(ty0 + mine) of them.
+            let e =
+                unsafe { Epilogue::image(dst, residual, img, (cout, h, w), &packed.bias, relu) };
             // SAFETY: the prepared image has rows 2·ty .. 2·ty + 3 of every tile row ty < th,
             // with wq = tp + 1 columns per phase; row r's transform writes columns
             // r·tw .. r·tw + tp ≤ stride of v, and its output transform reads as many of m;
