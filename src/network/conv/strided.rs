@@ -187,7 +187,7 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
         );
         let mine = plan.rows.min(th - ty0);
         let width = plan.columns.min(tw - tx0);
-        let columns = whole_vectors((mine - 1) * width + width);
+        let columns = whole_vectors(mine * width);
         let image = &x[img * cin * h * w..][..cin * h * w];
         BUFFERS.with(|b| {
             let (v, m, lay) = &mut *b.borrow_mut();
