@@ -862,7 +862,9 @@ fn unmark(m: u64) -> (usize, u64, f32) {
 /// that lies more than `max_height` above it is associated again without the ground classes
 /// (its U probability too), and goes to a thing, another stuff class or U.
 /// With a thing clearance, a point put on a thing that lies less than the clearance above it
-/// is associated again without the things, and goes to a stuff class or U; with an unknown
+/// (or, in a square without a floor, above the lowest floor of the 8 squares around: the
+/// road beside a car whose body hides most of its square's) is associated again without the
+/// things, and goes to a stuff class or U; with an unknown
 /// clearance, a point put on U that lies less than that above it is associated again without
 /// U and the things, and goes to a stuff class (or stays where it was, if no stuff class
 /// scores: a non-finite embedding).
@@ -894,6 +896,12 @@ fn gate_ground(
             },
         )
     });
+    // The things' floor: where a square has none (a car can hide most of the road of its
+    // square), the lowest of the 8 around it.
+    let thing_floor = match check.thing_clearance {
+        Some(_) => check.grid.from_neighbours(&floor),
+        None => Vec::new(),
+    };
     let piece = points.len().div_ceil(rayon::current_num_threads()).max(1);
     // The ground points high above their floor and the thing and unknown points close above
     // it, piece by piece, a block at a time: every index is stored, and each count moves past
@@ -920,7 +928,11 @@ fn gate_ground(
                     let at = k * piece + b * BLOCK + i;
                     (hb[nh], lb[nl], ub[nu]) = (at, at, at);
                     nh += usize::from(kind == MARK_GROUND && above > check.max_height);
-                    nl += usize::from(kind == MARK_THING && floored && above < thing_c);
+                    nl += usize::from(
+                        kind == MARK_THING
+                            && thing_floor[c] != f32::INFINITY
+                            && z - thing_floor[c] < thing_c,
+                    );
                     nu += usize::from(kind == MARK_UNKNOWN && floored && above < unknown_c);
                 }
                 high.extend_from_slice(&hb[..nh]);
@@ -1488,8 +1500,18 @@ mod tests {
             mu: (0..f).map(|_| v(-1.0, 1.0)).collect(),
             log_var: v(-0.5, 0.5),
         };
-        let centers: Vec<[f32; 2]> = (0..40).map(|_| [v(-30.0, 30.0), v(-30.0, 30.0)]).collect();
+        let mut centers: Vec<[f32; 2]> =
+            (0..40).map(|_| [v(-30.0, 30.0), v(-30.0, 30.0)]).collect();
         let protos: Vec<Prototype> = (0..40).map(|_| proto(&mut v)).collect();
+        // Four squares of thing points close to the ground, with no floor of their own: an
+        // anchor at their centre, and their points on its prototype.
+        centers[0] = [2.0, 2.0];
+        for (p, e) in points.iter_mut().zip(emb.chunks_exact_mut(f)).skip(1) {
+            if (0.0..4.0).contains(&p[0]) && (0.0..4.0).contains(&p[1]) {
+                e.copy_from_slice(&protos[0].mu);
+                p[2] *= 0.1;
+            }
+        }
         // The ground's prototype at the centre of the embeddings, so that it wins most points.
         let mut stuff: Vec<Prototype> = (0..3).map(|_| proto(&mut v)).collect();
         stuff[1] = Prototype {
@@ -1530,6 +1552,25 @@ mod tests {
             z.get(1).copied().unwrap_or(f32::INFINITY)
         };
         let floors: Vec<f32> = points.iter().map(floor).collect();
+        // The things' floor: the square's own, or where it has none the lowest of the 8
+        // around it.
+        let thing_floors: Vec<f32> = (points.iter().zip(&floors))
+            .map(|(p, &own)| {
+                if own.is_finite() {
+                    return own;
+                }
+                let mut low = f32::INFINITY;
+                for dy in [-2.0, 0.0, 2.0] {
+                    for dx in [-2.0, 0.0, 2.0] {
+                        let q = [p[0] + dx, p[1] + dy, 0.0];
+                        if q[0].abs() < 30.0 && q[1].abs() < 30.0 {
+                            low = low.min(floor(&q));
+                        }
+                    }
+                }
+                low
+            })
+            .collect();
         let no_things = ThingSet {
             centers: &[],
             prototypes: &[],
@@ -1560,8 +1601,8 @@ mod tests {
                 want[i] = a;
             }
         };
-        // The points of `kind` within `c` of their floor.
-        let near_floor = |kind: fn(&Assignment) -> bool, c: f32| -> Vec<usize> {
+        // The points of `kind` within `c` of their floor among `floors`.
+        let near_floor = |kind: fn(&Assignment) -> bool, floors: &[f32], c: f32| -> Vec<usize> {
             (0..n)
                 .filter(|&i| {
                     kind(&plain[i].assignment)
@@ -1607,7 +1648,9 @@ mod tests {
                 high.len()
             );
             if let Some(c) = clearance {
-                let low = near_floor(|a| matches!(a, Assignment::Thing(_)), c);
+                let low = near_floor(|a| matches!(a, Assignment::Thing(_)), &thing_floors, c);
+                let lent = low.iter().filter(|&&i| floors[i].is_infinite()).count();
+                assert!(lent > 5, "{lent} low thing points on a floor from around");
                 let things_won = plain
                     .iter()
                     .filter(|a| matches!(a.assignment, Assignment::Thing(_)))
@@ -1626,7 +1669,7 @@ mod tests {
                     .iter()
                     .filter(|a| a.assignment == Assignment::Unknown)
                     .count();
-                let low_u = near_floor(|a| *a == Assignment::Unknown, 4.0 * c);
+                let low_u = near_floor(|a| *a == Assignment::Unknown, &floors, 4.0 * c);
                 assert!(
                     low_u.len() > 20 && low_u.len() < u_won,
                     "{} of {u_won}",

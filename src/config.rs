@@ -130,8 +130,10 @@ pub struct GroundGate {
     /// second-lowest, see [`crate::ground::floor_per_square`]) a point may go to one.
     pub max_height: f32,
     /// Where set, how high (m) above that floor a point must lie to go to a thing: one
-    /// put on a thing closer to the ground competes again without the things. None: things
-    /// reach down to the ground.
+    /// put on a thing closer to the ground competes again without the things. In a cell
+    /// without a floor (fewer than two ground points: a car can hide most of its cell's road),
+    /// the lowest floor of the 8 cells around it counts. None: things reach down to the
+    /// ground.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub thing_clearance: Option<f32>,
     /// Where set, the same for U: a point put on U that lies less than this (m) above the floor

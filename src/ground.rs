@@ -35,6 +35,28 @@ impl GroundGrid {
         Self::new(roi.x, roi.y)
     }
 
+    /// Per square, `floor`'s value where it is finite, else the lowest finite one of the 8
+    /// squares around it (+∞ where none is).
+    pub fn from_neighbours(&self, floor: &[f32]) -> Vec<f32> {
+        assert_eq!(floor.len(), self.len());
+        let (nx, ny) = (self.nx, self.ny);
+        (0..nx * ny)
+            .map(|c| {
+                if floor[c].is_finite() {
+                    return floor[c];
+                }
+                let (x, y) = (c % nx, c / nx);
+                let mut low = f32::INFINITY;
+                for yy in y.saturating_sub(1)..(y + 2).min(ny) {
+                    for xx in x.saturating_sub(1)..(x + 2).min(nx) {
+                        low = low.min(floor[yy * nx + xx]);
+                    }
+                }
+                low
+            })
+            .collect()
+    }
+
     /// How many squares there are.
     pub fn len(&self) -> usize {
         self.nx * self.ny
@@ -147,6 +169,33 @@ mod tests {
         assert_eq!(g.square(&[3.9, 2.9, 0.0]), 7);
         // A rounding past an edge stays in the last square.
         assert_eq!(g.square(&[4.0, 3.0, 0.0]), 7);
+    }
+
+    #[test]
+    fn a_square_without_a_floor_takes_the_lowest_around_it() {
+        // 3 × 3 squares (y = 0 first): floors in the middle and in the last row's first two;
+        // a square with one keeps it, the others take the lowest of the 8 around them.
+        let g = GroundGrid::new([0.0, 6.0], [0.0, 6.0]);
+        let inf = f32::INFINITY;
+        #[rustfmt::skip]
+        let floor = [
+            inf, inf, inf,
+            inf, 0.3, inf,
+            0.1, 0.2, inf,
+        ];
+        #[rustfmt::skip]
+        let want = [
+            0.3, 0.3, 0.3,
+            0.1, 0.3, 0.2,
+            0.1, 0.2, 0.2,
+        ];
+        assert_eq!(g.from_neighbours(&floor), want);
+        // No floor anywhere near: none.
+        let g = GroundGrid::new([0.0, 8.0], [0.0, 2.0]);
+        assert_eq!(
+            g.from_neighbours(&[0.5, inf, inf, inf]),
+            [0.5, 0.5, inf, inf]
+        );
     }
 
     #[test]
