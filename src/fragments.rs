@@ -8,7 +8,6 @@
 //! such a detection touches an unknown instance bigger than itself, which a real vehicle,
 //! pedestrian or motorbike rarely does.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use crate::config::Absorption;
@@ -34,14 +33,27 @@ pub fn absorb(
     if !seg.instances.iter().any(|i| i.is_unknown) || seg.instances.iter().all(|i| i.is_unknown) {
         return 0;
     }
-    // Members of each instance (indices into `pts`), and their bounding boxes.
-    let mut members: Vec<Vec<u32>> = vec![Vec::new(); n];
-    for (i, &o) in input_index.iter().enumerate() {
-        let id = seg.instance_ids[o as usize];
-        if id != 0 {
-            members[id as usize - 1].push(i as u32);
-        }
-    }
+    // Members of each instance (indices into `pts`, in order), and their bounding boxes: each
+    // thread lists a piece of the region's points, and the pieces' lists are joined.
+    let piece = input_index
+        .len()
+        .div_ceil(rayon::current_num_threads())
+        .max(1);
+    let pieces: Vec<Vec<Vec<u32>>> = (input_index.par_chunks(piece).enumerate())
+        .map(|(c, idx)| {
+            let mut members: Vec<Vec<u32>> = vec![Vec::new(); n];
+            for (i, &o) in idx.iter().enumerate() {
+                let id = seg.instance_ids[o as usize];
+                if id != 0 {
+                    members[id as usize - 1].push((c * piece + i) as u32);
+                }
+            }
+            members
+        })
+        .collect();
+    let mut members: Vec<Vec<u32>> = (0..n)
+        .map(|k| pieces.iter().flat_map(|p| p[k].iter().copied()).collect())
+        .collect();
     let bounds: Vec<Bounds> = members.iter().map(|m| Bounds::of(pts, m)).collect();
     let sizes: Vec<usize> = members.iter().map(Vec::len).collect();
     let unknown = |k: usize| seg.instances[k].is_unknown;
@@ -63,22 +75,15 @@ pub fn absorb(
             c
         })
         .collect();
-    // A tree over each candidate's points.
+    // A grid over each candidate's points.
     let mut wanted = vec![false; n];
     for &u in candidates.iter().flatten() {
         wanted[u] = true;
     }
-    let trees: Vec<Option<ImmutableKdTree<f32, 3>>> = (0..n)
+    let grids: Vec<Option<Contact>> = (0..n)
         .into_par_iter()
-        .map(|u| {
-            wanted[u].then(|| {
-                let cloud: Vec<[f32; 3]> = members[u].iter().map(|&i| pts[i as usize]).collect();
-                ImmutableKdTree::new_from_slice(&cloud)
-                    .expect("fewer than 2^32 points build a tree")
-            })
-        })
+        .map(|u| wanted[u].then(|| Contact::new(pts, &members[u], &bounds[u], rule.max_gap)))
         .collect();
-    let gap2 = rule.max_gap * rule.max_gap;
     // Per instance: the unknown instance it joins, the first candidate that enough of its
     // points touch (in the rule's f32: 0.1 of 10 points is 1 point there, not a hair more).
     let joins: Vec<Option<usize>> = (0..n)
@@ -86,19 +91,10 @@ pub fn absorb(
         .map(|k| {
             let need = rule.min_contact * sizes[k] as f32;
             candidates[k].iter().copied().find(|&u| {
-                let tree = trees[u].as_ref().expect("a candidate has a tree");
-                let reach = bounds[u].grown(rule.max_gap);
+                let grid = grids[u].as_ref().expect("a candidate has a grid");
                 let mut touching = 0usize;
                 for &i in &members[k] {
-                    let p = &pts[i as usize];
-                    if reach.holds(p)
-                        && tree
-                            .query(p)
-                            .nearest_one::<SquaredEuclidean<f32>>()
-                            .execute()
-                            .distance
-                            <= gap2
-                    {
+                    if grid.touches(&pts[i as usize]) {
                         // At least one point, and enough of them.
                         touching += 1;
                         if touching as f32 >= need {
@@ -179,9 +175,98 @@ impl Bounds {
     fn meets(&self, o: &Self) -> bool {
         (0..3).all(|a| self.lo[a] <= o.hi[a] && o.lo[a] <= self.hi[a])
     }
+}
 
-    fn holds(&self, p: &[f32; 3]) -> bool {
-        (0..3).all(|a| self.lo[a] <= p[a] && p[a] <= self.hi[a])
+/// Most cells of a [`Contact`] grid per point it holds: a candidate spread thin over a wide box
+/// gets wider cells instead of a table of empty ones.
+const CELLS_PER_POINT: usize = 4;
+
+/// One unknown instance's points sorted into cells over x and y of at least the gap's side,
+/// within its box grown by the gap: every point within the gap of a query lies in the 3 × 3
+/// cells around the query's own (the 3 cells of a row in one run). With a k-d tree per
+/// candidate instead, and the members listed on one thread, [`absorb`] took 1.23 ms at the
+/// median of 21 bench frames against 0.69 (both on each frame's same input).
+struct Contact {
+    x0: f32,
+    y0: f32,
+    cell: f32,
+    nx: usize,
+    ny: usize,
+    gap2: f32,
+    /// Where each cell's points start in `points` (row-major cells, one more entry).
+    start: Vec<u32>,
+    points: Vec<[f32; 3]>,
+}
+
+impl Contact {
+    fn new(pts: &[[f32; 3]], members: &[u32], bounds: &Bounds, gap: f32) -> Self {
+        let reach = bounds.grown(gap);
+        let (wx, wy) = (reach.hi[0] - reach.lo[0], reach.hi[1] - reach.lo[1]);
+        let mut cell = gap;
+        let span = |w: f32, cell: f32| (w / cell) as usize + 1;
+        while span(wx, cell).saturating_mul(span(wy, cell))
+            > CELLS_PER_POINT * members.len().max(16)
+        {
+            cell *= 2.0;
+        }
+        let (nx, ny) = (span(wx, cell), span(wy, cell));
+        let (x0, y0) = (reach.lo[0], reach.lo[1]);
+        let cell_of = |p: &[f32; 3]| {
+            let x = (((p[0] - x0) / cell) as usize).min(nx - 1);
+            let y = (((p[1] - y0) / cell) as usize).min(ny - 1);
+            y * nx + x
+        };
+        let mut start = vec![0u32; nx * ny + 1];
+        for &i in members {
+            start[cell_of(&pts[i as usize]) + 1] += 1;
+        }
+        for c in 0..nx * ny {
+            start[c + 1] += start[c];
+        }
+        let mut points = vec![[0.0; 3]; members.len()];
+        for &i in members {
+            // start[c] is the next free slot of cell c until the fill is done.
+            let c = cell_of(&pts[i as usize]);
+            points[start[c] as usize] = pts[i as usize];
+            start[c] += 1;
+        }
+        // Each start moved to its cell's end, which is where the next one starts.
+        start.rotate_right(1);
+        start[0] = 0;
+        Self {
+            x0,
+            y0,
+            cell,
+            nx,
+            ny,
+            gap2: gap * gap,
+            start,
+            points,
+        }
+    }
+
+    /// Whether a point of the instance lies within the gap of `p` (distance ≤ gap).
+    fn touches(&self, p: &[f32; 3]) -> bool {
+        let (fx, fy) = ((p[0] - self.x0) / self.cell, (p[1] - self.y0) / self.cell);
+        // Outside the grown box (or not finite): no point within the gap.
+        if !(fx >= 0.0 && fx < self.nx as f32 && fy >= 0.0 && fy < self.ny as f32) {
+            return false;
+        }
+        let (cx, cy) = (fx as usize, fy as usize);
+        let (c0, c1) = (cx.saturating_sub(1), (cx + 1).min(self.nx - 1));
+        for row in cy.saturating_sub(1)..=(cy + 1).min(self.ny - 1) {
+            let run = self.start[row * self.nx + c0] as usize
+                ..self.start[row * self.nx + c1 + 1] as usize;
+            for q in &self.points[run] {
+                let d2 = (p[0] - q[0]) * (p[0] - q[0])
+                    + (p[1] - q[1]) * (p[1] - q[1])
+                    + (p[2] - q[2]) * (p[2] - q[2]);
+                if d2 <= self.gap2 {
+                    return true;
+                }
+            }
+        }
+        false
     }
 }
 
@@ -189,6 +274,48 @@ impl Bounds {
 mod tests {
     use super::*;
     use crate::result::{Box3, Instance, Timings, CLASS_IGNORED};
+
+    #[test]
+    fn a_contact_grid_finds_what_brute_force_finds() {
+        let mut rng = crate::rng::SplitMix64::new(9);
+        // A compact instance, a thin one 60 m long (its cells widen), and a single point; the
+        // queries fill a box a little larger than each.
+        for (n, side, thin, gap) in [
+            (400, 3.0, 1.0, 0.3),
+            (300, 60.0, 0.01, 0.3),
+            (1, 1.0, 1.0, 0.5),
+        ] {
+            let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|_| [v(0.0, side), v(0.0, side * thin), v(0.0, 2.0)])
+                .collect();
+            let members: Vec<u32> = (0..n as u32).collect();
+            let grid = Contact::new(&pts, &members, &Bounds::of(&pts, &members), gap);
+            assert!(
+                grid.nx * grid.ny <= CELLS_PER_POINT * n.max(16),
+                "{} cells",
+                grid.nx * grid.ny
+            );
+            let mut hits = 0;
+            for _ in 0..2000 {
+                let q = [
+                    v(-1.0, side + 1.0),
+                    v(-1.0, side * thin + 1.0),
+                    v(-0.5, 2.5),
+                ];
+                let want = pts.iter().any(|p| {
+                    (p[0] - q[0]) * (p[0] - q[0])
+                        + (p[1] - q[1]) * (p[1] - q[1])
+                        + (p[2] - q[2]) * (p[2] - q[2])
+                        <= gap * gap
+                });
+                assert_eq!(grid.touches(&q), want, "{q:?}, {n} points");
+                hits += usize::from(want);
+            }
+            assert!(hits > 20, "{hits} queries touch");
+            assert!(!grid.touches(&[f32::NAN, 0.0, 0.0]));
+        }
+    }
 
     /// A row of `n` points along x from `x0`, 0.1 m apart.
     fn row(x0: f32, n: usize) -> Vec<[f32; 3]> {
