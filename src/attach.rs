@@ -11,24 +11,18 @@
 //! (0.11–0.21 m above the floor for the middle 80 %), and 62 % within 0.2 m of a point of their
 //! object's cluster.
 
+use std::ops::ControlFlow;
+
 use rayon::prelude::*;
 
 use crate::cluster::NOISE;
+use crate::neighbours::{distance2, PlaneCells};
 
-/// Most cells of the attach's grid: a region wider than that many cells of the radius gets
-/// cells as many times wider as it takes (any side of at least the radius finds every point
-/// within it).
-const MAX_CELLS: usize = 1 << 22;
-
-/// The noise attach's buffers, kept from call to call (the grid's cell table is a megabyte for
-/// the `default` region at 0.15 m).
+/// The noise attach's buffers, kept from call to call.
 #[derive(Debug, Default)]
 pub struct NoiseAttach {
-    /// Where each cell's clustered points start in `order` (row-major cells, one more entry).
-    start: Vec<u32>,
-    /// The clustered points (their index in the labels), cell by cell, in index order within
-    /// a cell.
-    order: Vec<u32>,
+    /// The clustered points, by their index in the labels.
+    grid: PlaneCells,
 }
 
 impl NoiseAttach {
@@ -38,96 +32,42 @@ impl NoiseAttach {
     /// an attached point draws no other. `point(k)` is where the point labelled `labels[k]`
     /// lies. Returns how many points joined a cluster.
     ///
-    /// The clustered points go into a grid of cells of side `radius` over x and y (a counting
-    /// sort), so a noise point looks only at the 3 × 3 cells around its own: on the bench
-    /// frame 17k noise points, of which 300 join, took 13–19 ms on a k-d tree over the 18k
-    /// clustered ones, most of it for the points far from any cluster.
+    /// The clustered points go into a [`PlaneCells`] grid, so a noise point looks only at the
+    /// 3 × 3 cells around its own: on the bench frame 17k noise points, of which 300 join,
+    /// took 13–19 ms on a k-d tree over the 18k clustered ones, most of it for the points far
+    /// from any cluster.
     pub fn run<P>(&mut self, labels: &mut [i32], point: P, radius: f32) -> usize
     where
         P: Fn(usize) -> [f32; 3] + Sync,
     {
-        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        let mut clustered = 0usize;
-        for (k, l) in labels.iter().enumerate() {
-            if *l != NOISE {
-                let p = point(k);
-                clustered += 1;
-                for a in 0..2 {
-                    lo[a] = lo[a].min(p[a]);
-                    hi[a] = hi[a].max(p[a]);
-                }
-            }
-        }
-        if clustered == 0 || clustered == labels.len() || radius.is_nan() || radius <= 0.0 {
+        if radius.is_nan() || radius <= 0.0 {
             return 0;
         }
-        let mut cell = radius;
-        let span = |cell: f32, a: usize| ((hi[a] - lo[a]) / cell) as usize + 1;
-        while span(cell, 0).saturating_mul(span(cell, 1)) > MAX_CELLS {
-            cell *= 2.0;
+        let grid = &mut self.grid;
+        grid.build(
+            radius,
+            (labels.iter().enumerate())
+                .filter(|(_, l)| **l != NOISE)
+                .map(|(k, _)| (k as u32, point(k))),
+        );
+        if grid.is_empty() || grid.len() == labels.len() {
+            return 0;
         }
-        let (nx, ny) = (span(cell, 0), span(cell, 1));
-        let cell_of = |p: &[f32; 3]| {
-            let x = (((p[0] - lo[0]) / cell) as usize).min(nx - 1);
-            let y = (((p[1] - lo[1]) / cell) as usize).min(ny - 1);
-            y * nx + x
-        };
-        // Counting sort of the clustered points by cell.
-        let start = &mut self.start;
-        start.clear();
-        start.resize(nx * ny + 1, 0);
-        for (k, l) in labels.iter().enumerate() {
-            if *l != NOISE {
-                start[cell_of(&point(k)) + 1] += 1;
-            }
-        }
-        for c in 0..nx * ny {
-            start[c + 1] += start[c];
-        }
-        let order = &mut self.order;
-        order.resize(clustered, 0);
-        for (k, l) in labels.iter().enumerate() {
-            if *l != NOISE {
-                // start[c] is the next free slot of cell c until the fill is done.
-                let c = cell_of(&point(k));
-                order[start[c] as usize] = k as u32;
-                start[c] += 1;
-            }
-        }
-        // Each start moved to its cell's end, which is where the next one starts.
-        start.rotate_right(1);
-        start[0] = 0;
-        let (start, order, labels_in) = (&*start, &*order, &*labels);
+        let (grid, labels_in) = (&*grid, &*labels);
         let r2 = radius * radius;
         let joined: Vec<(usize, i32)> = (0..labels_in.len())
             .into_par_iter()
             .filter(|&k| labels_in[k] == NOISE)
             .filter_map(|k| {
                 let p = point(k);
-                let (fx, fy) = ((p[0] - lo[0]) / cell, (p[1] - lo[1]) / cell);
-                // Beyond the cells next to the grid (or not finite): no clustered point near.
-                if !(fx >= -1.0 && fx < (nx + 1) as f32 && fy >= -1.0 && fy < (ny + 1) as f32) {
-                    return None;
-                }
-                let (cx, cy) = (fx.floor() as isize, fy.floor() as isize);
                 let mut best: Option<(f32, u32)> = None;
-                for row in (cy - 1).max(0)..=(cy + 1).min(ny as isize - 1) {
-                    let (c0, c1) = ((cx - 1).max(0), (cx + 1).min(nx as isize - 1));
-                    if c0 > c1 {
-                        continue;
+                grid.near(&p, |j, q| {
+                    let d2 = distance2(&p, q);
+                    if d2 <= r2 && best.is_none_or(|b| (d2, j) < b) {
+                        best = Some((d2, j));
                     }
-                    let first = row as usize * nx;
-                    let run = start[first + c0 as usize]..start[first + c1 as usize + 1];
-                    for &j in &order[run.start as usize..run.end as usize] {
-                        let q = point(j as usize);
-                        let d2 = (p[0] - q[0]) * (p[0] - q[0])
-                            + (p[1] - q[1]) * (p[1] - q[1])
-                            + (p[2] - q[2]) * (p[2] - q[2]);
-                        if d2 <= r2 && best.is_none_or(|b| (d2, j) < b) {
-                            best = Some((d2, j));
-                        }
-                    }
-                }
+                    ControlFlow::Continue(())
+                });
                 best.map(|(_, j)| (k, labels_in[j as usize]))
             })
             .collect();

@@ -8,9 +8,12 @@
 //! such a detection touches an unknown instance bigger than itself, which a real vehicle,
 //! pedestrian or motorbike rarely does.
 
+use std::ops::ControlFlow;
+
 use rayon::prelude::*;
 
 use crate::config::Absorption;
+use crate::neighbours::{distance2, PlaneCells};
 use crate::result::{centroid_and_height, fit_box, Segmentation, CLASS_UNKNOWN};
 
 /// Apply `rule` to `seg`: every known-thing instance joins the largest unknown instance that
@@ -80,10 +83,29 @@ pub fn absorb(
     for &u in candidates.iter().flatten() {
         wanted[u] = true;
     }
-    let grids: Vec<Option<Contact>> = (0..n)
+    let grids: Vec<Option<PlaneCells>> = (0..n)
         .into_par_iter()
-        .map(|u| wanted[u].then(|| Contact::new(pts, &members[u], &bounds[u], rule.max_gap)))
+        .map(|u| {
+            wanted[u].then(|| {
+                let mut grid = PlaneCells::default();
+                grid.build(
+                    rule.max_gap,
+                    members[u].iter().map(|&i| (i, pts[i as usize])),
+                );
+                grid
+            })
+        })
         .collect();
+    let gap2 = rule.max_gap * rule.max_gap;
+    let touches = |grid: &PlaneCells, p: &[f32; 3]| {
+        grid.near(p, |_, q| {
+            if distance2(p, q) <= gap2 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        })
+    };
     // Per instance: the unknown instance it joins, the first candidate that enough of its
     // points touch (in the rule's f32: 0.1 of 10 points is 1 point there, not a hair more).
     let joins: Vec<Option<usize>> = (0..n)
@@ -94,7 +116,7 @@ pub fn absorb(
                 let grid = grids[u].as_ref().expect("a candidate has a grid");
                 let mut touching = 0usize;
                 for &i in &members[k] {
-                    if grid.touches(&pts[i as usize]) {
+                    if touches(grid, &pts[i as usize]) {
                         // At least one point, and enough of them.
                         touching += 1;
                         if touching as f32 >= need {
@@ -177,145 +199,10 @@ impl Bounds {
     }
 }
 
-/// Most cells of a [`Contact`] grid per point it holds: a candidate spread thin over a wide box
-/// gets wider cells instead of a table of empty ones.
-const CELLS_PER_POINT: usize = 4;
-
-/// One unknown instance's points sorted into cells over x and y of at least the gap's side,
-/// within its box grown by the gap: every point within the gap of a query lies in the 3 × 3
-/// cells around the query's own (the 3 cells of a row in one run). With a k-d tree per
-/// candidate instead, and the members listed on one thread, [`absorb`] took 1.23 ms at the
-/// median of 21 bench frames against 0.69 (both on each frame's same input).
-struct Contact {
-    x0: f32,
-    y0: f32,
-    cell: f32,
-    nx: usize,
-    ny: usize,
-    gap2: f32,
-    /// Where each cell's points start in `points` (row-major cells, one more entry).
-    start: Vec<u32>,
-    points: Vec<[f32; 3]>,
-}
-
-impl Contact {
-    fn new(pts: &[[f32; 3]], members: &[u32], bounds: &Bounds, gap: f32) -> Self {
-        let reach = bounds.grown(gap);
-        let (wx, wy) = (reach.hi[0] - reach.lo[0], reach.hi[1] - reach.lo[1]);
-        let mut cell = gap;
-        let span = |w: f32, cell: f32| (w / cell) as usize + 1;
-        while span(wx, cell).saturating_mul(span(wy, cell))
-            > CELLS_PER_POINT * members.len().max(16)
-        {
-            cell *= 2.0;
-        }
-        let (nx, ny) = (span(wx, cell), span(wy, cell));
-        let (x0, y0) = (reach.lo[0], reach.lo[1]);
-        let cell_of = |p: &[f32; 3]| {
-            let x = (((p[0] - x0) / cell) as usize).min(nx - 1);
-            let y = (((p[1] - y0) / cell) as usize).min(ny - 1);
-            y * nx + x
-        };
-        let mut start = vec![0u32; nx * ny + 1];
-        for &i in members {
-            start[cell_of(&pts[i as usize]) + 1] += 1;
-        }
-        for c in 0..nx * ny {
-            start[c + 1] += start[c];
-        }
-        let mut points = vec![[0.0; 3]; members.len()];
-        for &i in members {
-            // start[c] is the next free slot of cell c until the fill is done.
-            let c = cell_of(&pts[i as usize]);
-            points[start[c] as usize] = pts[i as usize];
-            start[c] += 1;
-        }
-        // Each start moved to its cell's end, which is where the next one starts.
-        start.rotate_right(1);
-        start[0] = 0;
-        Self {
-            x0,
-            y0,
-            cell,
-            nx,
-            ny,
-            gap2: gap * gap,
-            start,
-            points,
-        }
-    }
-
-    /// Whether a point of the instance lies within the gap of `p` (distance ≤ gap).
-    fn touches(&self, p: &[f32; 3]) -> bool {
-        let (fx, fy) = ((p[0] - self.x0) / self.cell, (p[1] - self.y0) / self.cell);
-        // Outside the grown box (or not finite): no point within the gap.
-        if !(fx >= 0.0 && fx < self.nx as f32 && fy >= 0.0 && fy < self.ny as f32) {
-            return false;
-        }
-        let (cx, cy) = (fx as usize, fy as usize);
-        let (c0, c1) = (cx.saturating_sub(1), (cx + 1).min(self.nx - 1));
-        for row in cy.saturating_sub(1)..=(cy + 1).min(self.ny - 1) {
-            let run = self.start[row * self.nx + c0] as usize
-                ..self.start[row * self.nx + c1 + 1] as usize;
-            for q in &self.points[run] {
-                let d2 = (p[0] - q[0]) * (p[0] - q[0])
-                    + (p[1] - q[1]) * (p[1] - q[1])
-                    + (p[2] - q[2]) * (p[2] - q[2]);
-                if d2 <= self.gap2 {
-                    return true;
-                }
-            }
-        }
-        false
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::result::{Box3, Instance, Timings, CLASS_IGNORED};
-
-    #[test]
-    fn a_contact_grid_finds_what_brute_force_finds() {
-        let mut rng = crate::rng::SplitMix64::new(9);
-        // A compact instance, a thin one 60 m long (its cells widen), and a single point; the
-        // queries fill a box a little larger than each.
-        for (n, side, thin, gap) in [
-            (400, 3.0, 1.0, 0.3),
-            (300, 60.0, 0.01, 0.3),
-            (1, 1.0, 1.0, 0.5),
-        ] {
-            let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
-            let pts: Vec<[f32; 3]> = (0..n)
-                .map(|_| [v(0.0, side), v(0.0, side * thin), v(0.0, 2.0)])
-                .collect();
-            let members: Vec<u32> = (0..n as u32).collect();
-            let grid = Contact::new(&pts, &members, &Bounds::of(&pts, &members), gap);
-            assert!(
-                grid.nx * grid.ny <= CELLS_PER_POINT * n.max(16),
-                "{} cells",
-                grid.nx * grid.ny
-            );
-            let mut hits = 0;
-            for _ in 0..2000 {
-                let q = [
-                    v(-1.0, side + 1.0),
-                    v(-1.0, side * thin + 1.0),
-                    v(-0.5, 2.5),
-                ];
-                let want = pts.iter().any(|p| {
-                    (p[0] - q[0]) * (p[0] - q[0])
-                        + (p[1] - q[1]) * (p[1] - q[1])
-                        + (p[2] - q[2]) * (p[2] - q[2])
-                        <= gap * gap
-                });
-                assert_eq!(grid.touches(&q), want, "{q:?}, {n} points");
-                hits += usize::from(want);
-            }
-            assert!(hits > 20, "{hits} queries touch");
-            assert!(!grid.touches(&[f32::NAN, 0.0, 0.0]));
-        }
-    }
 
     /// A row of `n` points along x from `x0`, 0.1 m apart.
     fn row(x0: f32, n: usize) -> Vec<[f32; 3]> {

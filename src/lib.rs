@@ -24,8 +24,9 @@
 //! The modules follow the data flow: [`sweep`] (history and ego-motion) → [`bev`] (reversed
 //! trilinear voxelization) → [`network`] (backbone, detection head, embedding head) →
 //! [`decode`] (anchors, NMS, prototypes, point embeddings) → [`associate`] (eq. 1 against the
-//! prototypes and U) → [`cluster`] (DBSCAN over eq. 2) → [`fragments`] (known things that are parts of unknown
-//! objects join them) → [`result`]. [`config`] holds the one
+//! prototypes and U) → [`cluster`] (DBSCAN over eq. 2) → [`attach`] (noise points join the
+//! nearest cluster) → [`fragments`] (known things that are parts of unknown objects join them;
+//! both search on [`neighbours`]) → [`result`]. [`config`] holds the one
 //! model description, which [`weights`] stores inside the safetensors file; [`engine`] runs the
 //! stages in order.
 //!
@@ -54,6 +55,7 @@ pub mod ground;
 pub mod attach;
 pub mod cluster;
 pub mod fragments;
+pub mod neighbours;
 
 pub mod result;
 

@@ -1,0 +1,245 @@
+//! Fixed-radius neighbour search in 3D for the steps after DBSCAN (the noise attach and the
+//! fragment absorption's contact test): the points sorted into square cells over x and y of
+//! at least the radius's side, so that every point within the radius of a query lies in the
+//! 3 × 3 cells around the query's own, whose rows are 3 runs of the sorted points. The points
+//! are stored with their cells, so a run is read without a gather.
+//!
+//! (A row-major table of cells over the points' box beat a hashed one: the noise attach took
+//! 2.6–2.9 ms on bench frames with 9 buckets a query against 1.4–1.8 for the table's 3 row
+//! runs on the same frames; and a k-d tree per instance in the contact test, 1.23 ms at the
+//! median of 21 frames for the whole absorption against 0.69 with this grid.)
+
+use std::ops::ControlFlow;
+
+/// Most cells per point: points spread thin over a wide box get wider cells instead of a
+/// table of empty ones (any side of at least the radius finds every point within it).
+const CELLS_PER_POINT: usize = 16;
+
+/// Cells a grid may have whatever its number of points.
+const MIN_CELLS: usize = 256;
+
+/// Points (each with the caller's id) in row-major cells over their box, kept from call to
+/// call.
+#[derive(Debug, Default)]
+pub struct PlaneCells {
+    x0: f32,
+    y0: f32,
+    cell: f32,
+    nx: usize,
+    ny: usize,
+    /// Where each cell's points start in `entries` (one more entry closes the last).
+    start: Vec<u32>,
+    /// The points and their ids, cell by cell, in the order given within a cell.
+    entries: Vec<(u32, [f32; 3])>,
+    /// The points as given, and their cells (the counting sort's input).
+    given: Vec<(u32, [f32; 3])>,
+    cells: Vec<u32>,
+}
+
+impl PlaneCells {
+    /// Sort `points` for queries within `radius` (> 0; +∞ puts them all in one cell). Forgets
+    /// the points of the call before.
+    pub fn build(&mut self, radius: f32, points: impl Iterator<Item = (u32, [f32; 3])>) {
+        assert!(radius > 0.0, "radius {radius}");
+        self.given.clear();
+        self.given.extend(points);
+        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        // The box of the finite coordinates (a non-finite one goes to an edge cell, and no
+        // distance to it is within the radius).
+        for (_, p) in &self.given {
+            for a in 0..2 {
+                if p[a].is_finite() {
+                    lo[a] = lo[a].min(p[a]);
+                    hi[a] = hi[a].max(p[a]);
+                }
+            }
+        }
+        for a in 0..2 {
+            if lo[a] > hi[a] {
+                (lo[a], hi[a]) = (0.0, 0.0);
+            }
+        }
+        let most = (CELLS_PER_POINT * self.given.len()).max(MIN_CELLS);
+        let mut cell = radius.min(f32::MAX);
+        let span = |cell: f32, a: usize| ((hi[a] - lo[a]) / cell) as usize + 1;
+        while span(cell, 0).saturating_mul(span(cell, 1)) > most && cell < f32::MAX / 2.0 {
+            cell *= 2.0;
+        }
+        let (nx, ny) = (span(cell, 0), span(cell, 1));
+        (self.x0, self.y0, self.cell, self.nx, self.ny) = (lo[0], lo[1], cell, nx, ny);
+        let cell_of = |p: &[f32; 3]| {
+            let x = (((p[0] - lo[0]) / cell) as usize).min(nx - 1);
+            let y = (((p[1] - lo[1]) / cell) as usize).min(ny - 1);
+            (y * nx + x) as u32
+        };
+        self.cells.clear();
+        self.cells
+            .extend(self.given.iter().map(|(_, p)| cell_of(p)));
+        let start = &mut self.start;
+        start.clear();
+        start.resize(nx * ny + 1, 0);
+        for &c in &self.cells {
+            start[c as usize + 1] += 1;
+        }
+        for c in 0..nx * ny {
+            start[c + 1] += start[c];
+        }
+        self.entries.resize(self.given.len(), (0, [0.0; 3]));
+        for (&c, &entry) in self.cells.iter().zip(&self.given) {
+            // start[c] is the next free slot of cell c until the fill is done.
+            self.entries[start[c as usize] as usize] = entry;
+            start[c as usize] += 1;
+        }
+        // Each start moved to its cell's end, which is where the next one starts.
+        start.rotate_right(1);
+        start[0] = 0;
+    }
+
+    /// How many points the grid holds.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether the grid holds no point.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Call `visit` with the id and place of every point in the 3 × 3 cells around `p` (so
+    /// with every point within the radius of `p`, and some others), until it breaks. Returns
+    /// whether it broke.
+    pub fn near(
+        &self,
+        p: &[f32; 3],
+        mut visit: impl FnMut(u32, &[f32; 3]) -> ControlFlow<()>,
+    ) -> bool {
+        if self.entries.is_empty() {
+            return false;
+        }
+        let (fx, fy) = ((p[0] - self.x0) / self.cell, (p[1] - self.y0) / self.cell);
+        // Beyond the cells next to the grid (or not finite): no point near.
+        let (nx, ny) = (self.nx as f32, self.ny as f32);
+        if !(fx >= -1.0 && fx < nx + 1.0 && fy >= -1.0 && fy < ny + 1.0) {
+            return false;
+        }
+        let (cx, cy) = (fx.floor() as isize, fy.floor() as isize);
+        let (c0, c1) = ((cx - 1).max(0), (cx + 1).min(self.nx as isize - 1));
+        if c0 > c1 {
+            return false;
+        }
+        for row in (cy - 1).max(0)..=(cy + 1).min(self.ny as isize - 1) {
+            let first = row as usize * self.nx;
+            let run = self.start[first + c0 as usize] as usize
+                ..self.start[first + c1 as usize + 1] as usize;
+            for (id, q) in &self.entries[run] {
+                if visit(*id, q).is_break() {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+}
+
+/// The squared distance of two points.
+#[inline]
+pub fn distance2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
+    (p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1]) + (p[2] - q[2]) * (p[2] - q[2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every point within the radius of each query, by the grid and by brute force.
+    #[test]
+    fn the_cells_around_a_query_hold_every_point_within_the_radius() {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let mut grid = PlaneCells::default();
+        // Dense and sparse clouds, a thin one 60 m long (its cells widen), coordinates of
+        // kilometres, a single point; queries fill a box a little larger than the points'.
+        for (n, side, thin, radius, at) in [
+            (500, 4.0, 1.0, 0.3, 0.0),
+            (2000, 60.0, 1.0, 0.15, -30.0),
+            (300, 60.0, 0.01, 0.3, 0.0),
+            (400, 10.0, 1.0, 0.5, 5e4),
+            (1, 1.0, 1.0, 0.5, 0.0),
+        ] {
+            let mut v = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+            let points: Vec<[f32; 3]> = (0..n)
+                .map(|_| {
+                    [
+                        at as f32 + v(0.0, side),
+                        at as f32 + v(0.0, side * thin),
+                        v(0.0, 1.0),
+                    ]
+                })
+                .collect();
+            grid.build(
+                radius,
+                points.iter().enumerate().map(|(k, p)| (k as u32, *p)),
+            );
+            assert_eq!(grid.len(), n);
+            assert!(grid.nx * grid.ny <= (CELLS_PER_POINT * n).max(MIN_CELLS));
+            let r2 = radius * radius;
+            let mut found = 0;
+            for _ in 0..1000 {
+                let q = [
+                    at as f32 + v(-1.0, side + 1.0),
+                    at as f32 + v(-1.0, side * thin + 1.0),
+                    v(-0.5, 1.5),
+                ];
+                let mut got = Vec::new();
+                let broke = grid.near(&q, |id, at| {
+                    assert_eq!(*at, points[id as usize]);
+                    if distance2(&q, at) <= r2 {
+                        got.push(id);
+                    }
+                    ControlFlow::Continue(())
+                });
+                assert!(!broke);
+                got.sort_unstable();
+                let want: Vec<u32> = (0..n as u32)
+                    .filter(|&j| distance2(&q, &points[j as usize]) <= r2)
+                    .collect();
+                assert_eq!(got, want, "{n} points, side {side}, radius {radius}");
+                found += want.len();
+            }
+            assert!(found > 0, "{found} found");
+        }
+        // A break stops the visit.
+        let mut seen = 0;
+        assert!(grid.near(&[0.5, 0.5, 0.5], |_, _| {
+            seen += 1;
+            ControlFlow::Break(())
+        }));
+        assert_eq!(seen, 1);
+        grid.build(1.0, std::iter::empty());
+        assert!(grid.is_empty());
+        assert!(!grid.near(&[0.0; 3], |_, _| panic!("an empty grid visits nothing")));
+        grid.build(1.0, [(7, [0.0; 3])].into_iter());
+        for q in [[f32::NAN; 3], [f32::INFINITY, 0.0, 0.0]] {
+            assert!(!grid.near(&q, |_, _| panic!("a non-finite query meets nothing")));
+        }
+        // Non-finite points leave the box to the others; an infinite radius, one cell.
+        let odd = [
+            (0, [f32::NAN, 1.0, 0.0]),
+            (1, [f32::INFINITY, 0.0, 0.0]),
+            (2, [0.5; 3]),
+        ];
+        grid.build(0.25, odd.into_iter());
+        // x: the one finite value; y: 0 to 1 m in cells of 0.25 m.
+        assert_eq!((grid.nx, grid.ny), (1, 5));
+        grid.build(
+            f32::INFINITY,
+            [(0, [-1e30, 0.0, 0.0]), (1, [1e30, 0.0, 0.0])].into_iter(),
+        );
+        assert_eq!((grid.nx, grid.ny), (1, 1));
+        let mut ids = Vec::new();
+        grid.near(&[0.0; 3], |id, _| {
+            ids.push(id);
+            ControlFlow::Continue(())
+        });
+        assert_eq!(ids, [0, 1]);
+    }
+}
