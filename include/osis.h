@@ -184,8 +184,9 @@ typedef struct {
   /**
    * The ground gate's thing clearance (not in the paper): a point the association puts on
    * a thing but that lies less than this height (m, ≥ 0) above the ground gate's floor of
-   * its 2 m ground cell competes again without the things. 0: none. Negative: the
-   * model's setting. A clearance on a model without a ground gate is refused.
+   * its 2 m ground cell (in a cell without one, the lowest floor of the 8 cells around it)
+   * competes again without the things. 0: none. Negative: the model's setting. A
+   * clearance on a model without a ground gate is refused.
    */
   double thing_clearance;
   /**

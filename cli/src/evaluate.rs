@@ -120,8 +120,8 @@ struct GroundArgs {
     ground_classes: Option<Vec<String>>,
     /// Override the ground gate's thing clearance: a point the association puts on a thing
     /// but that lies less than this height (m) above the ground gate's floor of its 2 m
-    /// ground cell competes again without the things; `off` for none (methods that use the
-    /// model).
+    /// ground cell (in a cell without one, the lowest of the 8 around) competes again without
+    /// the things; `off` for none (methods that use the model).
     #[arg(long, value_parser = parse_or_off)]
     thing_clearance: Option<OrOff>,
     /// Override the ground gate's unknown clearance: a point the association puts on U but
