@@ -16,7 +16,8 @@ use std::ops::ControlFlow;
 use rayon::prelude::*;
 
 use crate::cluster::NOISE;
-use crate::neighbours::{distance2, PlaneCells};
+use crate::lanes::sq_dist;
+use crate::neighbours::PlaneCells;
 
 /// The noise attach's buffers, kept from call to call.
 #[derive(Debug, Default)]
@@ -62,7 +63,7 @@ impl NoiseAttach {
                 let p = point(k);
                 let mut best: Option<(f32, u32)> = None;
                 grid.near(&p, |j, q| {
-                    let d2 = distance2(&p, q);
+                    let d2 = sq_dist(&p, q);
                     if d2 <= r2 && best.is_none_or(|b| (d2, j) < b) {
                         best = Some((d2, j));
                     }

@@ -13,7 +13,8 @@ use std::ops::ControlFlow;
 use rayon::prelude::*;
 
 use crate::config::Absorption;
-use crate::neighbours::{distance2, PlaneCells};
+use crate::lanes::sq_dist;
+use crate::neighbours::PlaneCells;
 use crate::result::{centroid_and_height, fit_box, Segmentation, CLASS_UNKNOWN};
 
 /// Apply `rule` to `seg`: every known-thing instance joins the largest unknown instance that
@@ -99,7 +100,7 @@ pub fn absorb(
     let gap2 = rule.max_gap * rule.max_gap;
     let touches = |grid: &PlaneCells, p: &[f32; 3]| {
         grid.near(p, |_, q| {
-            if distance2(p, q) <= gap2 {
+            if sq_dist(p, q) <= gap2 {
                 ControlFlow::Break(())
             } else {
                 ControlFlow::Continue(())

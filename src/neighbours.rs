@@ -141,15 +141,10 @@ impl PlaneCells {
     }
 }
 
-/// The squared distance of two points.
-#[inline]
-pub fn distance2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
-    (p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1]) + (p[2] - q[2]) * (p[2] - q[2])
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::lanes::sq_dist;
 
     /// Every point within the radius of each query, by the grid and by brute force.
     #[test]
@@ -192,7 +187,7 @@ mod tests {
                 let mut got = Vec::new();
                 let broke = grid.near(&q, |id, at| {
                     assert_eq!(*at, points[id as usize]);
-                    if distance2(&q, at) <= r2 {
+                    if sq_dist(&q, at) <= r2 {
                         got.push(id);
                     }
                     ControlFlow::Continue(())
@@ -200,7 +195,7 @@ mod tests {
                 assert!(!broke);
                 got.sort_unstable();
                 let want: Vec<u32> = (0..n as u32)
-                    .filter(|&j| distance2(&q, &points[j as usize]) <= r2)
+                    .filter(|&j| sq_dist(&q, &points[j as usize]) <= r2)
                     .collect();
                 assert_eq!(got, want, "{n} points, side {side}, radius {radius}");
                 found += want.len();
