@@ -387,6 +387,29 @@ mod tests {
     }
 
     #[test]
+    fn to_hwc_moves_every_value_to_its_pixel() {
+        // Channel and pixel counts on and off the 8 × 8 blocks, a pixel count past one task
+        // and not a multiple of 8 in the last one, and one channel.
+        let mut out = vec![7.0; 3];
+        for (c, hw) in [
+            (128, 6400),
+            (17, 6400),
+            (8, 8),
+            (9, 300),
+            (3, 5),
+            (1, 260),
+            (16, 0),
+        ] {
+            let chw: Vec<f32> = (0..c * hw).map(|i| i as f32).collect();
+            to_hwc(&chw, c, hw, &mut out);
+            let want: Vec<f32> = (0..hw)
+                .flat_map(|p| (0..c).map(move |ch| (ch * hw + p) as f32))
+                .collect();
+            assert_eq!(out, want, "{c} channels, {hw} pixels");
+        }
+    }
+
+    #[test]
     fn rotated_iou_by_hand() {
         let a = anchor([0.0, 0.0], 2.0, 2.0, 0.0, 1.0);
         assert!((rotated_iou(&a, &a) - 1.0).abs() < 1e-5);
