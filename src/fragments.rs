@@ -38,27 +38,40 @@ pub fn absorb(
         return 0;
     }
     // Members of each instance (indices into `pts`, in order), and their bounding boxes: each
-    // thread lists a piece of the region's points, and the pieces' lists are joined.
+    // thread lists a piece of the region's points and boxes them as it goes (a pass of its
+    // own over the members, on one thread, took 0.18–0.23 ms of a bench frame's 0.6–1.3), and
+    // the pieces' lists and boxes are joined.
     let piece = input_index
         .len()
         .div_ceil(rayon::current_num_threads())
         .max(1);
-    let pieces: Vec<Vec<Vec<u32>>> = (input_index.par_chunks(piece).enumerate())
+    let pieces: Vec<(Vec<Vec<u32>>, Vec<Bounds>)> = (input_index.par_chunks(piece).enumerate())
         .map(|(c, idx)| {
             let mut members: Vec<Vec<u32>> = vec![Vec::new(); n];
+            let mut bounds = vec![Bounds::EMPTY; n];
             for (i, &o) in idx.iter().enumerate() {
                 let id = seg.instance_ids[o as usize];
                 if id != 0 {
-                    members[id as usize - 1].push((c * piece + i) as u32);
+                    let at = c * piece + i;
+                    members[id as usize - 1].push(at as u32);
+                    bounds[id as usize - 1].add(&pts[at]);
                 }
             }
-            members
+            (members, bounds)
         })
         .collect();
     let mut members: Vec<Vec<u32>> = (0..n)
-        .map(|k| pieces.iter().flat_map(|p| p[k].iter().copied()).collect())
+        .map(|k| {
+            let mut m = Vec::with_capacity(pieces.iter().map(|p| p.0[k].len()).sum());
+            for p in &pieces {
+                m.extend_from_slice(&p.0[k]);
+            }
+            m
+        })
         .collect();
-    let bounds: Vec<Bounds> = members.iter().map(|m| Bounds::of(pts, m)).collect();
+    let bounds: Vec<Bounds> = (0..n)
+        .map(|k| (pieces.iter()).fold(Bounds::EMPTY, |b, p| b.union(&p.1[k])))
+        .collect();
     let sizes: Vec<usize> = members.iter().map(Vec::len).collect();
     let unknown = |k: usize| seg.instances[k].is_unknown;
     // Per thing: the unknown instances it may join, largest first (the first of equals): big
@@ -143,7 +156,10 @@ pub fn absorb(
         }
     }
     // The grown instances measured again; the joined ones dropped and the rest renumbered.
+    // `renumber[id]`: an instance's new id, or that of the one it joined (no joined instance
+    // is joined: the unknown ones join none); 0 stays 0.
     let mut kept = Vec::with_capacity(n - absorbed);
+    let mut renumber = vec![0u32; n + 1];
     for (k, mut inst) in std::mem::take(&mut seg.instances).into_iter().enumerate() {
         if joins[k].is_some() {
             continue;
@@ -156,11 +172,21 @@ pub fn absorb(
             inst.num_points = m.len() as u32;
         }
         inst.id = kept.len() as u32 + 1;
-        for &i in m {
-            seg.instance_ids[input_index[i as usize] as usize] = inst.id;
-        }
+        renumber[k + 1] = inst.id;
         kept.push(inst);
     }
+    for (k, u) in joins.iter().enumerate() {
+        if let Some(u) = *u {
+            renumber[k + 1] = renumber[u + 1];
+        }
+    }
+    // On the pool, in one pass over the input's ids (each instance's members in turn, on one
+    // thread, took 0.14–0.2 ms of a bench frame).
+    seg.instance_ids.par_chunks_mut(16 * 1024).for_each(|ids| {
+        for id in ids {
+            *id = renumber[*id as usize];
+        }
+    });
     seg.instances = kept;
     absorbed
 }
@@ -173,19 +199,27 @@ struct Bounds {
 }
 
 impl Bounds {
-    /// The box of `members` (indices into `pts`); empty (lo > hi) for none.
-    fn of(pts: &[[f32; 3]], members: &[u32]) -> Self {
-        let mut b = Self {
-            lo: [f32::INFINITY; 3],
-            hi: [f32::NEG_INFINITY; 3],
-        };
-        for p in members.iter().map(|&i| &pts[i as usize]) {
-            for ((lo, hi), v) in b.lo.iter_mut().zip(&mut b.hi).zip(p) {
-                *lo = lo.min(*v);
-                *hi = hi.max(*v);
-            }
+    /// The box of no point (lo > hi).
+    const EMPTY: Self = Self {
+        lo: [f32::INFINITY; 3],
+        hi: [f32::NEG_INFINITY; 3],
+    };
+
+    /// Grow the box to hold `p`.
+    #[inline]
+    fn add(&mut self, p: &[f32; 3]) {
+        for ((lo, hi), v) in self.lo.iter_mut().zip(&mut self.hi).zip(p) {
+            *lo = lo.min(*v);
+            *hi = hi.max(*v);
         }
-        b
+    }
+
+    /// The box of both boxes' points.
+    fn union(&self, o: &Self) -> Self {
+        Self {
+            lo: std::array::from_fn(|a| self.lo[a].min(o.lo[a])),
+            hi: std::array::from_fn(|a| self.hi[a].max(o.hi[a])),
+        }
     }
 
     fn grown(&self, by: f32) -> Self {
