@@ -46,8 +46,9 @@ unsafe fn splat_band(
     out: *mut f32,
     rows: std::ops::Range<usize>,
 ) {
+    // (The vector loop adds pairs of neighbouring columns; a valid grid is at least 16 wide.)
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if std::arch::is_x86_feature_detected!("avx2") && cfg.grid_w() >= 2 {
         let whole = points.len() / 8 * 8;
         // SAFETY: the CPU has AVX2; the caller's promise is passed on. The points go in their
         // order: the blocks of 8, then the rest.
@@ -63,11 +64,15 @@ unsafe fn splat_band(
 
 /// [`splat_band`] for a whole number of blocks of 8 points: the transform, the region test
 /// and every corner's index and weight for 8 points at a time in AVX2 registers, then the adds
-/// point by point in order. The same operations in the same order as
-/// [`splat_band_scalar`] (no FMA), so the same sums to the last bit.
+/// point by point in order, the two x corners of a row as one add of two floats (a Sim4D
+/// sweep's 125k points three times: 3.33–3.59 ms a call against 3.46–3.71 with one add a
+/// corner, medians of 200 calls in seven alternating runs). The same
+/// operations in the same order as [`splat_band_scalar`] (no FMA), so the same sums to the
+/// last bit.
 ///
 /// # Safety
-/// As [`splat_band`], on a CPU with AVX2, with `points.len()` a multiple of 8.
+/// As [`splat_band`], on a CPU with AVX2, with `points.len()` a multiple of 8 and a grid at
+/// least 2 cells wide.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn splat_band_avx2(
@@ -145,10 +150,21 @@ unsafe fn splat_band_avx2(
         let (xi, xw) = axis(px, roi.x[0], v, w);
         let (yi, yw) = axis(py, roi.y[0], v, h);
         let (zi, zw) = axis(pz, roi.z[0], vz, z);
-        // Corner c = (y, z, x) bits, the scalar loop's order: index (zi·h + yi)·w + xi and
-        // weight (wz·wy)·wx.
-        let mut index = [[0i32; 8]; 8];
-        let mut weight = [[0f32; 8]; 8];
+        // The two x corners as one pair of neighbouring cells from `x0`: where a point's x
+        // corners are clamped onto one cell (its first or last column), the pair is the
+        // column and its neighbour inside the row, the weights swapped so that the clamped
+        // corner's weight (0) goes to the neighbour; adding it changes nothing.
+        let edge = _mm256_castsi256_ps(_mm256_cmpeq_epi32(xi[0], xi[1]));
+        let x0 = _mm256_min_epi32(xi[0], _mm256_set1_epi32(w as i32 - 2));
+        let xw = [
+            _mm256_blendv_ps(xw[0], xw[1], edge),
+            _mm256_blendv_ps(xw[1], xw[0], edge),
+        ];
+        // Pair p = (y, z) bits, the scalar loop's order of corners: index (zi·h + yi)·w + x0
+        // and the weights (wz·wy)·wx of both x corners, side by side (lanes 0, 1, 4, 5 from
+        // the first 8 floats, 2, 3, 6, 7 from the next).
+        let mut index = [[0i32; 8]; 4];
+        let mut weight = [[0f32; 16]; 4];
         let mut row_y = [[0i32; 8]; 2];
         for a in 0..2 {
             _mm256_storeu_si256(row_y[a].as_mut_ptr().cast(), yi[a]);
@@ -156,24 +172,29 @@ unsafe fn splat_band_avx2(
                 let row =
                     _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(zi[b], hh), yi[a]), ww);
                 let wzy = _mm256_mul_ps(zw[b], yw[a]);
-                for c in 0..2 {
-                    let corner = a * 4 + b * 2 + c;
-                    _mm256_storeu_si256(
-                        index[corner].as_mut_ptr().cast(),
-                        _mm256_add_epi32(row, xi[c]),
-                    );
-                    _mm256_storeu_ps(weight[corner].as_mut_ptr(), _mm256_mul_ps(wzy, xw[c]));
-                }
+                let pair = a * 2 + b;
+                _mm256_storeu_si256(index[pair].as_mut_ptr().cast(), _mm256_add_epi32(row, x0));
+                let (w0, w1) = (_mm256_mul_ps(wzy, xw[0]), _mm256_mul_ps(wzy, xw[1]));
+                _mm256_storeu_ps(weight[pair].as_mut_ptr(), _mm256_unpacklo_ps(w0, w1));
+                _mm256_storeu_ps(weight[pair].as_mut_ptr().add(8), _mm256_unpackhi_ps(w0, w1));
             }
         }
+        const LANE_PAIR: [usize; 8] = [0, 2, 8, 10, 4, 6, 12, 14];
         for k in (0..8).filter(|k| mask & (1 << k) != 0) {
-            for corner in 0..8 {
-                if !all_rows && !rows.contains(&(row_y[corner / 4][k] as usize)) {
+            for pair in 0..4 {
+                if !all_rows && !rows.contains(&(row_y[pair / 2][k] as usize)) {
                     continue;
                 }
-                // SAFETY: every index is clamped into the block (zi < z, yi < h, xi < w), and
-                // its row is in this task's band.
-                unsafe { *out.add(index[corner][k] as usize) += weight[corner][k] };
+                // SAFETY: every index is clamped into the block (zi < z, yi < h, x0 ≤ w − 2,
+                // so x0 + 1 < w in the same row), and its row is in this task's band. Both
+                // cells at once: two floats loaded, added and stored.
+                unsafe {
+                    let at = out.add(index[pair][k] as usize).cast::<__m128i>();
+                    let add = _mm_loadl_epi64(weight[pair].as_ptr().add(LANE_PAIR[k]).cast());
+                    let sum =
+                        _mm_add_ps(_mm_castsi128_ps(_mm_loadl_epi64(at)), _mm_castsi128_ps(add));
+                    _mm_storel_epi64(at, _mm_castps_si128(sum));
+                }
             }
         }
     }
