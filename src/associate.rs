@@ -402,6 +402,21 @@ unsafe fn ranked_avx2(xy: &[[f32; RANKED]; 2], p: &[f32; 3], n: usize, k: usize)
     let dx = _mm256_sub_ps(_mm256_set1_ps(p[0]), _mm256_loadu_ps(xy[0].as_ptr()));
     let dy = _mm256_sub_ps(_mm256_set1_ps(p[1]), _mm256_loadu_ps(xy[1].as_ptr()));
     let all = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
+    let real = (1u32 << n) - 1;
+    // k = 1 (the shipped model's): rank 0 is the first of the smallest, found by a minimum
+    // across the lanes, where no distance is NaN (whose rank the loop below counts as 0).
+    // The bench frame's k-nearest look-ups of 120k points (19k of them searched here) took
+    // 1.81–1.82 thread-ms with it, 1.93–1.99 with the loop (three alternating runs).
+    if k == 1
+        && n > 0
+        && _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(all, all)) as u32 & real == 0
+    {
+        let m = _mm256_min_ps(all, _mm256_permute2f128_ps::<1>(all, all));
+        let m = _mm256_min_ps(m, _mm256_shuffle_ps::<0b0100_1110>(m, m));
+        let m = _mm256_min_ps(m, _mm256_shuffle_ps::<0b1011_0001>(m, m));
+        let at = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(all, m)) as u32 & real;
+        return 1 << at.trailing_zeros();
+    }
     let mut d = [0f32; RANKED];
     _mm256_storeu_ps(d.as_mut_ptr(), all);
     let mut keep = 0;
