@@ -388,8 +388,9 @@ mod tests {
 
     #[test]
     fn to_hwc_moves_every_value_to_its_pixel() {
-        // Channel and pixel counts on and off the 8 × 8 blocks, a pixel count past one task
-        // and not a multiple of 8 in the last one, and one channel.
+        // The `default` point and thing maps' shapes (128 and 17 channels of 80 × 80), small
+        // and odd ones, one channel and no pixel; into one buffer reused from call to call,
+        // which holds other values at first.
         let mut out = vec![7.0; 3];
         for (c, hw) in [
             (128, 6400),
