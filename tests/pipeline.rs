@@ -194,6 +194,13 @@ fn one_model_serves_sessions_on_several_threads() {
     });
 }
 
+/// The shipped `default` model.
+fn shipped_model() -> Arc<Model> {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/osis-default.safetensors");
+    Arc::new(Model::load(path).unwrap())
+}
+
 /// The real sweeps shipped beside the repository (KITTI HDL-64E and nuScenes 32-beam).
 fn real(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -297,9 +304,7 @@ fn folding_batch_norm_changes_nothing_but_speed() {
 
 #[test]
 fn fragment_absorption_moves_things_into_the_unknown_instance_they_touch() {
-    let shipped =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/osis-default.safetensors");
-    let m = Arc::new(Model::load(shipped).unwrap());
+    let m = shipped_model();
     let cloud = io::read_sweep(real("kitti_000008.bin")).unwrap();
     let segment = |absorption| {
         let mut s = Session::new(m.clone());
@@ -370,9 +375,7 @@ fn fragment_absorption_moves_things_into_the_unknown_instance_they_touch() {
 
 #[test]
 fn noise_attach_gives_noise_near_a_cluster_that_cluster() {
-    let shipped =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/osis-default.safetensors");
-    let m = Arc::new(Model::load(shipped).unwrap());
+    let m = shipped_model();
     let cloud = io::read_sweep(real("kitti_000008.bin")).unwrap();
     let radius = 0.15f32;
     // Every cluster an instance and no absorption, so that the instances are DBSCAN's
