@@ -234,7 +234,9 @@ pub fn point_embeddings(
     let (h, w) = cfg.feature_hw();
     let f = cfg.embedding_dim;
     assert_eq!(point_hwc.len(), h * w * f * cfg.z_bins, "point map size");
-    out.clear();
+    // Every value is written below: the last frame's are not cleared first (zeroing the bench
+    // frame's 3.9 MB on one thread took 0.64 ms of a decode of 3.96, in one process with and
+    // without it, frame by frame in turn).
     out.resize(points.len() * f, 0.0);
     // Chunks of points per task.
     const CHUNK: usize = 512;
@@ -540,7 +542,8 @@ mod tests {
                 [roi.x[1], roi.y[1], roi.z[1]],
                 [-0.0; 3],
             ]);
-            let mut got = Vec::new();
+            // A buffer of the last frame's values (here NaN, and longer): each is overwritten.
+            let mut got = vec![f32::NAN; (pts.len() + 5) * f];
             point_embeddings(&cfg, &map, &pts, &mut got);
             let mut want = vec![0.0; pts.len() * f];
             embed_scalar(&cfg, &map, &pts, &mut want);
