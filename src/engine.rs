@@ -153,6 +153,11 @@ struct Frame {
     ground: Vec<u32>,
     kept_ground: Vec<usize>,
     features: Vec<f32>,
+    /// The unknown points' places, in the order of `unknown`: copied beside their features,
+    /// so that the noise attach reads them in turn rather than gathers them from `pts` (its
+    /// grid build over the bench frame's 20k clustered points took 0.5 ms with the gather,
+    /// 0.2 without).
+    unknown_xyz: Vec<[f32; 3]>,
 }
 
 /// The unknown points grouped by DBSCAN cluster, kept from frame to frame.
@@ -484,12 +489,15 @@ impl Session {
         fr.features.resize(len, 0.0);
         const ROWS: usize = 1024;
         let (pts, emb) = (&fr.pts, &fr.emb);
+        fr.unknown_xyz.resize(fr.unknown.len(), [0.0; 3]);
         fr.features
             .par_chunks_mut(ROWS * (3 + f))
+            .zip(fr.unknown_xyz.par_chunks_mut(ROWS))
             .zip(fr.unknown.par_chunks(ROWS))
-            .for_each(|(rows, unknown)| {
-                for (dst, &i) in rows.chunks_exact_mut(3 + f).zip(unknown) {
+            .for_each(|((rows, xyz), unknown)| {
+                for ((dst, &i), at) in rows.chunks_exact_mut(3 + f).zip(unknown).zip(xyz) {
                     let i = i as usize;
+                    *at = pts[i];
                     let (xyz, phi) = dst.split_at_mut(3);
                     for (d, v) in xyz.iter_mut().zip(&pts[i]) {
                         *d = v * sb;
@@ -518,9 +526,8 @@ impl Session {
         );
         let labels = labels?;
         if let Some(radius) = inf.noise_attach {
-            let (pts, unknown) = (&fr.pts, &fr.unknown);
-            self.attach
-                .run(labels, |k| pts[unknown[k] as usize], radius);
+            let xyz = &fr.unknown_xyz;
+            self.attach.run(labels, |k| xyz[k], radius);
         }
         add_unknown_instances(
             &mut seg,
