@@ -165,7 +165,8 @@ struct Frame {
 struct Clusters {
     /// Per cluster, where its members start in `members`; one extra entry closes the last.
     start: Vec<usize>,
-    /// Indices (into the region's points) of the clustered points, cluster after cluster.
+    /// Positions (in the unknown points' order) of the clustered points, cluster after
+    /// cluster.
     members: Vec<u32>,
 }
 
@@ -531,7 +532,7 @@ impl Session {
         }
         add_unknown_instances(
             &mut seg,
-            &fr.pts,
+            &fr.unknown_xyz,
             &fr.idx,
             &fr.assoc,
             &fr.unknown,
@@ -632,12 +633,16 @@ fn assemble_things(
 }
 
 /// Add the unknown clusters of at least `min_unknown_points` points to `seg` as instances,
-/// numbered on from its last; `labels` are DBSCAN's for the points `unknown`. The clusters are
-/// measured side by side on the pool, then numbered in label order.
+/// numbered on from its last; `labels` are DBSCAN's for the points `unknown` (indices into the
+/// region's points, whose `input_index` and `assoc` these are), and `xyz` their places. The
+/// clusters are measured side by side on the pool, then numbered in label order. (Measured on
+/// `xyz`, which the unknown points' features step writes in turn, rather than on the region's
+/// points gathered: 0.92 → 0.83 ms at the median of 45 frames on a slow spell, both versions in
+/// one process, frame by frame in turn.)
 #[allow(clippy::too_many_arguments)]
 fn add_unknown_instances(
     seg: &mut Segmentation,
-    pts: &[[f32; 3]],
+    xyz: &[[f32; 3]],
     input_index: &[u32],
     assoc: &[Association],
     unknown: &[u32],
@@ -657,10 +662,10 @@ fn add_unknown_instances(
         start[c + 1] += start[c];
     }
     members.resize(start[n_clusters], 0);
-    for (&l, &i) in labels.iter().zip(unknown) {
+    for (k, &l) in labels.iter().enumerate() {
         if l != NOISE {
             // start[l] is the next free slot of cluster l until the fill is done.
-            members[start[l as usize]] = i;
+            members[start[l as usize]] = k as u32;
             start[l as usize] += 1;
         }
     }
@@ -675,12 +680,12 @@ fn add_unknown_instances(
             if members.len() < min_unknown_points.max(1) {
                 return None;
             }
-            let spread = centroid_and_height(pts, members);
+            let spread = centroid_and_height(xyz, members);
             // Cluster members are points assigned Unknown, which all carry their U probability.
             let score = members
                 .iter()
-                .map(|&i| {
-                    assoc[i as usize]
+                .map(|&k| {
+                    assoc[unknown[k as usize] as usize]
                         .unknown_prob
                         .expect("an unknown point has its U probability")
                 })
@@ -693,15 +698,15 @@ fn add_unknown_instances(
                 num_points: members.len() as u32,
                 score,
                 centroid: spread.0,
-                bbox: fit_box(pts, members, spread),
+                bbox: fit_box(xyz, members, spread),
             };
             Some((c, instance))
         })
         .collect();
     for (c, mut instance) in found {
         instance.id = seg.instances.len() as u32 + 1;
-        for &i in &members[start[c]..start[c + 1]] {
-            seg.instance_ids[input_index[i as usize] as usize] = instance.id;
+        for &k in &members[start[c]..start[c + 1]] {
+            seg.instance_ids[input_index[unknown[k as usize] as usize] as usize] = instance.id;
         }
         seg.instances.push(instance);
     }
