@@ -149,8 +149,12 @@ struct Frame {
     /// Indices (into `pts`) of the unknown points (those DBSCAN clusters, then those the
     /// ground removal lets only join a cluster) and their eq. (2) features.
     unknown: Vec<u32>,
-    /// The ground removal's unknown points, and how many of each chunk the filter kept.
-    ground: Vec<u32>,
+    /// The filter that finds them, chunk by chunk on the pool: the clustered ones, and the
+    /// ground removal's, each at the start of its chunk (as long as `pts`, never cut: closed up
+    /// and cut like `pts`, both took 0.78 ms a frame against 0.64 for this, which does not fill
+    /// again what the last frame cut off, in one process, frame by frame in turn); and how many
+    /// of each chunk of the ground removal's it kept (`kept` holds the others').
+    scan: [Vec<u32>; 2],
     kept_ground: Vec<usize>,
     features: Vec<f32>,
     /// The unknown points' places, in the order of `unknown`: copied beside their features,
@@ -182,6 +186,14 @@ fn close_up<T: Copy>(v: &mut Vec<T>, chunk: usize, kept: &[usize]) {
         len += k;
     }
     v.truncate(len);
+}
+
+/// Append to `out` the first `kept[c]` entries of each chunk c (of `chunk` entries) of `src`,
+/// in order.
+fn append_kept<T: Copy>(src: &[T], chunk: usize, kept: &[usize], out: &mut Vec<T>) {
+    for (c, &k) in kept.iter().enumerate() {
+        out.extend_from_slice(&src[c * chunk..][..k]);
+    }
 }
 
 /// One sensor stream: its last T sweeps and its inference parameters. Use from one thread at a
@@ -441,12 +453,13 @@ impl Session {
             fr.floor.measure(&grid, &fr.pts);
         }
         let n = fr.pts.len();
-        fr.unknown.resize(n, 0);
-        fr.ground.resize(n, 0);
+        fr.scan[0].resize(n, 0);
+        fr.scan[1].resize(n, 0);
         let (floor, pts) = (&fr.floor, &fr.pts);
-        fr.unknown
+        let [scan_u, scan_g] = &mut fr.scan;
+        scan_u
             .par_chunks_mut(CHUNK)
-            .zip(fr.ground.par_chunks_mut(CHUNK))
+            .zip(scan_g.par_chunks_mut(CHUNK))
             .zip(fr.assoc.par_chunks(CHUNK))
             .zip(pts.par_chunks(CHUNK))
             .enumerate()
@@ -474,11 +487,11 @@ impl Session {
                 (kept, low)
             })
             .unzip_into_vecs(&mut fr.kept, &mut fr.kept_ground);
-        close_up(&mut fr.unknown, CHUNK, &fr.kept);
-        close_up(&mut fr.ground, CHUNK, &fr.kept_ground);
+        fr.unknown.clear();
+        append_kept(&fr.scan[0], CHUNK, &fr.kept, &mut fr.unknown);
         // DBSCAN clusters the first `clustered`; the ground ones only join a cluster.
         let clustered = fr.unknown.len();
-        fr.unknown.extend_from_slice(&fr.ground);
+        append_kept(&fr.scan[1], CHUNK, &fr.kept_ground, &mut fr.unknown);
         let (sb, se) = (inf.beta.sqrt(), (1.0 - inf.beta).sqrt());
         // Every value is written below: the buffer is only sized, with room to spare when it
         // grows (sized exactly, it grew again in the next frame with a few more points).
