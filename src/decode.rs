@@ -234,8 +234,8 @@ pub fn point_embeddings(
     let (h, w) = cfg.feature_hw();
     let f = cfg.embedding_dim;
     assert_eq!(point_hwc.len(), h * w * f * cfg.z_bins, "point map size");
-    // Every value is written below: the last frame's are not cleared first (zeroing the bench
-    // frame's 3.9 MB on one thread took 0.64 ms of a decode of 3.96, in one process with and
+    // Every value is written below: the last frame's are not cleared first (zeroing a Sim4D
+    // sweep's 3.9 MB on one thread took 0.64 ms of a decode of 3.96, in one process with and
     // without it, frame by frame in turn).
     out.resize(points.len() * f, 0.0);
     // Chunks of points per task.

@@ -159,8 +159,8 @@ struct Frame {
     features: Vec<f32>,
     /// The unknown points' places, in the order of `unknown`: copied beside their features,
     /// so that the noise attach reads them in turn rather than gathers them from `pts` (its
-    /// grid build over the bench frame's 20k clustered points took 0.5 ms with the gather,
-    /// 0.2 without).
+    /// grid's gather of a Sim4D sweep's 20k clustered points took 0.5 ms from `pts`, 0.2 from
+    /// here).
     unknown_xyz: Vec<[f32; 3]>,
 }
 
