@@ -149,11 +149,11 @@ struct Frame {
     /// Indices (into `pts`) of the unknown points (those DBSCAN clusters, then those the
     /// ground removal lets only join a cluster) and their eq. (2) features.
     unknown: Vec<u32>,
-    /// The filter that finds them, chunk by chunk on the pool: the clustered ones, and the
-    /// ground removal's, each at the start of its chunk (as long as `pts`, never cut: closed up
-    /// and cut like `pts`, both took 0.78 ms a frame against 0.64 for this, which does not fill
-    /// again what the last frame cut off, in one process, frame by frame in turn); and how many
-    /// of each chunk of the ground removal's it kept (`kept` holds the others').
+    /// The filter that finds them, a chunk of `pts` at a time on the pool: at each chunk's
+    /// start, its unknown points to cluster (`scan[0]`) and the ground removal's (`scan[1]`);
+    /// and how many of the latter each chunk kept (`kept` counts the former). Never cut, so
+    /// that a frame does not fill again what the last one cut off (closed up in place and cut,
+    /// the step took 0.78 ms against 0.64, both in one process, frame by frame in turn).
     scan: [Vec<u32>; 2],
     kept_ground: Vec<usize>,
     features: Vec<f32>,
