@@ -37,13 +37,16 @@ pub fn absorb(
     if !seg.instances.iter().any(|i| i.is_unknown) || seg.instances.iter().all(|i| i.is_unknown) {
         return 0;
     }
-    // Members of each instance (indices into `pts`, in order), and their bounding boxes: each
-    // thread lists a piece of the region's points and boxes them as it goes (a pass of its
-    // own over the members, on one thread, took 0.18–0.23 ms of a bench frame's 0.6–1.3), and
-    // the pieces' lists and boxes are joined.
+    // Members of each instance (indices into `pts`, in order), and their bounding boxes: the
+    // threads list pieces of the region's points and box them as they go (a pass of its own
+    // over the members, on one thread, took 0.18–0.23 ms of a bench frame's 0.6–1.3), and the
+    // pieces' lists and boxes are joined. Four pieces a thread, since the members do not
+    // spread evenly over the points: a Sim4D sweep's two halves held 17k and 36k, and the
+    // listing took 0.545 ms at the median of 45 frames in four pieces a thread against 0.593 in
+    // one (eight: level with four), in one process, frame by frame in turn.
     let piece = input_index
         .len()
-        .div_ceil(rayon::current_num_threads())
+        .div_ceil(4 * rayon::current_num_threads())
         .max(1);
     let pieces: Vec<(Vec<Vec<u32>>, Vec<Bounds>)> = (input_index.par_chunks(piece).enumerate())
         .map(|(c, idx)| {
