@@ -508,12 +508,12 @@ impl Session {
             .par_chunks_mut(ROWS * (3 + f))
             .zip(fr.unknown_xyz.par_chunks_mut(ROWS))
             .zip(fr.unknown.par_chunks(ROWS))
-            .for_each(|((rows, xyz), unknown)| {
-                for ((dst, &i), at) in rows.chunks_exact_mut(3 + f).zip(unknown).zip(xyz) {
+            .for_each(|((rows, places), unknown)| {
+                for ((dst, &i), place) in rows.chunks_exact_mut(3 + f).zip(unknown).zip(places) {
                     let i = i as usize;
-                    *at = pts[i];
+                    *place = pts[i];
                     let (xyz, phi) = dst.split_at_mut(3);
-                    for (d, v) in xyz.iter_mut().zip(&pts[i]) {
+                    for (d, v) in xyz.iter_mut().zip(place.iter()) {
                         *d = v * sb;
                     }
                     for (d, v) in phi.iter_mut().zip(&emb[i * f..(i + 1) * f]) {
