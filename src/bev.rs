@@ -3,6 +3,10 @@
 //! bins become channels, and the sweeps are stacked along the channels, newest first:
 //! channel `t * Z + z` holds height bin `z` of sweep `t`, and pixel `(row, col)` is the cell at
 //! `y = y_min + (row + ½)·v`, `x = x_min + (col + ½)·v`.
+//!
+//! A stream keeps its input in a [`Bev`], which records the pieces of grid rows each fill
+//! writes, so that the next fill zeroes only those: a Sim4D sweep's points reach 4.5 % of a
+//! `default` grid's voxels, and 15 % of its rows' 32-float pieces.
 
 use rayon::prelude::*;
 
@@ -33,17 +37,43 @@ fn inside_weights(u: f32, n: usize) -> [(usize, f32); 2] {
     [(i0.max(0) as usize, w0), ((i0 + 1).min(last) as usize, w1)]
 }
 
+/// Floats per piece of a grid row whose writing a fill records (a power of two: the vector
+/// loop finds a cell's piece by a shift).
+const PIECE: usize = 32;
+const _: () = assert!(PIECE.is_power_of_two());
+
+/// Pieces of [`PIECE`] floats per grid row of `w` cells (the last one may be shorter).
+fn pieces_per_row(w: usize) -> usize {
+    w.div_ceil(PIECE)
+}
+
+/// Number of row pieces of the BEV input of `cfg`.
+fn pieces_len(cfg: &ModelConfig) -> usize {
+    cfg.input_channels() * cfg.grid_h() * pieces_per_row(cfg.grid_w())
+}
+
+/// Where a splat writes one sweep: its Z×H×W block of the input and that block's row-piece
+/// marks (Z×H×[`pieces_per_row`]). A splat that adds into cells x and x + 1 of a row marks the
+/// piece holding x; zeroing a marked piece also zeroes the first cell after it, so that every
+/// cell a fill wrote lies in a marked piece or just past one.
+#[derive(Clone, Copy)]
+struct Dst {
+    out: *mut f32,
+    marks: *mut u8,
+}
+
 /// Splat one sweep's points, moved into the newest sensor frame by `to_newest` (the top three
-/// rows of the transform; `None` for none), into `out`, a Z×H×W block, writing only grid rows
+/// rows of the transform; `None` for none), into `dst`, writing and marking only grid rows
 /// `rows` (so that tasks on disjoint row bands can share the block).
 ///
 /// # Safety
-/// `out` must point to a Z×H×W block that no other task writes in rows `rows`.
+/// `dst` must point to a sweep's block and its marks, which no other task writes in rows
+/// `rows`.
 unsafe fn splat_band(
     cfg: &ModelConfig,
     points: &[[f32; 3]],
     to_newest: Option<&[[f32; 4]; 3]>,
-    out: *mut f32,
+    dst: Dst,
     rows: std::ops::Range<usize>,
 ) {
     // (The vector loop adds pairs of neighbouring columns; a valid grid is at least 16 wide.)
@@ -53,13 +83,13 @@ unsafe fn splat_band(
         // SAFETY: the CPU has AVX2; the caller's promise is passed on. The points go in their
         // order: the blocks of 8, then the rest.
         unsafe {
-            splat_band_avx2(cfg, &points[..whole], to_newest, out, rows.clone());
-            splat_band_scalar(cfg, &points[whole..], to_newest, out, rows);
+            splat_band_avx2(cfg, &points[..whole], to_newest, dst, rows.clone());
+            splat_band_scalar(cfg, &points[whole..], to_newest, dst, rows);
         }
         return;
     }
     // SAFETY: the caller's promise.
-    unsafe { splat_band_scalar(cfg, points, to_newest, out, rows) }
+    unsafe { splat_band_scalar(cfg, points, to_newest, dst, rows) }
 }
 
 /// [`splat_band`] for a whole number of blocks of 8 points: the transform, the region test
@@ -79,7 +109,7 @@ unsafe fn splat_band_avx2(
     cfg: &ModelConfig,
     points: &[[f32; 3]],
     to_newest: Option<&[[f32; 4]; 3]>,
-    out: *mut f32,
+    dst: Dst,
     rows: std::ops::Range<usize>,
 ) {
     use std::arch::x86_64::*;
@@ -124,6 +154,7 @@ unsafe fn splat_band_avx2(
         )
     };
     let (hh, ww) = (_mm256_set1_epi32(h as i32), _mm256_set1_epi32(w as i32));
+    let per_row = _mm256_set1_epi32(pieces_per_row(w) as i32);
     // The scalar loop's early band test: a point reaches rows ⌊u⌋ and ⌊u⌋ + 1 only.
     let band = [rows.start as f32 - 1.0, rows.end as f32];
     for block in points.chunks_exact(8) {
@@ -164,16 +195,22 @@ unsafe fn splat_band_avx2(
         // and the weights (wz·wy)·wx of both x corners, side by side (lanes 0, 1, 4, 5 from
         // the first 8 floats, 2, 3, 6, 7 from the next).
         let mut index = [[0i32; 8]; 4];
+        let mut piece = [[0i32; 8]; 4];
         let mut weight = [[0f32; 16]; 4];
         let mut row_y = [[0i32; 8]; 2];
         for a in 0..2 {
             _mm256_storeu_si256(row_y[a].as_mut_ptr().cast(), yi[a]);
             for b in 0..2 {
-                let row =
-                    _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(zi[b], hh), yi[a]), ww);
+                let zy = _mm256_add_epi32(_mm256_mullo_epi32(zi[b], hh), yi[a]);
+                let row = _mm256_mullo_epi32(zy, ww);
                 let wzy = _mm256_mul_ps(zw[b], yw[a]);
                 let pair = a * 2 + b;
                 _mm256_storeu_si256(index[pair].as_mut_ptr().cast(), _mm256_add_epi32(row, x0));
+                let at = _mm256_add_epi32(
+                    _mm256_mullo_epi32(zy, per_row),
+                    _mm256_srli_epi32::<{ PIECE.trailing_zeros() as i32 }>(x0),
+                );
+                _mm256_storeu_si256(piece[pair].as_mut_ptr().cast(), at);
                 let (w0, w1) = (_mm256_mul_ps(wzy, xw[0]), _mm256_mul_ps(wzy, xw[1]));
                 _mm256_storeu_ps(weight[pair].as_mut_ptr(), _mm256_unpacklo_ps(w0, w1));
                 _mm256_storeu_ps(weight[pair].as_mut_ptr().add(8), _mm256_unpackhi_ps(w0, w1));
@@ -187,9 +224,10 @@ unsafe fn splat_band_avx2(
                 }
                 // SAFETY: every index is clamped into the block (zi < z, yi < h, x0 ≤ w − 2,
                 // so x0 + 1 < w in the same row), and its row is in this task's band. Both
-                // cells at once: two floats loaded, added and stored.
+                // cells at once: two floats loaded, added and stored; x0's piece marked.
                 unsafe {
-                    let at = out.add(index[pair][k] as usize).cast::<__m128i>();
+                    *dst.marks.add(piece[pair][k] as usize) = 1;
+                    let at = dst.out.add(index[pair][k] as usize).cast::<__m128i>();
                     let add = _mm_loadl_epi64(weight[pair].as_ptr().add(LANE_PAIR[k]).cast());
                     let sum =
                         _mm_add_ps(_mm_castsi128_ps(_mm_loadl_epi64(at)), _mm_castsi128_ps(add));
@@ -208,10 +246,11 @@ unsafe fn splat_band_scalar(
     cfg: &ModelConfig,
     points: &[[f32; 3]],
     to_newest: Option<&[[f32; 4]; 3]>,
-    out: *mut f32,
+    dst: Dst,
     rows: std::ops::Range<usize>,
 ) {
     let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
+    let per_row = pieces_per_row(w);
     let (v, vz) = (cfg.voxel_size, cfg.z_step());
     let all_rows = rows == (0..h);
     let row_of = |m: &[f32; 4], q: &[f32; 3]| m[0] * q[0] + m[1] * q[1] + m[2] * q[2] + m[3];
@@ -235,6 +274,9 @@ unsafe fn splat_band_scalar(
         }
         let xs = inside_weights(grid_coord(p[0], cfg.roi.x[0], v), w);
         let zs = inside_weights(grid_coord(p[2], cfg.roi.z[0], vz), z);
+        // Both x corners are the first one's cell or the next (see `inside_weights`); the
+        // piece marked is the vector loop's, that of the pair it adds (at most w − 2).
+        let piece = xs[0].0.min(w.saturating_sub(2)) / PIECE;
         for (yi, wy) in ys {
             if !all_rows && !rows.contains(&yi) {
                 continue;
@@ -242,10 +284,13 @@ unsafe fn splat_band_scalar(
             for (zi, wz) in zs {
                 let row = (zi * h + yi) * w;
                 let wzy = wz * wy;
-                for (xi, wx) in xs {
-                    // SAFETY: zi < z, yi < h, xi < w (inside_weights clamps indices), and row
-                    // yi is in this task's band.
-                    unsafe { *out.add(row + xi) += wzy * wx };
+                // SAFETY: zi < z, yi < h, xi < w (inside_weights clamps indices), and row
+                // yi is in this task's band.
+                unsafe {
+                    *dst.marks.add((zi * h + yi) * per_row + piece) = 1;
+                    for (xi, wx) in xs {
+                        *dst.out.add(row + xi) += wzy * wx;
+                    }
                 }
             }
         }
@@ -254,49 +299,136 @@ unsafe fn splat_band_scalar(
 
 /// Fill `out` (length [`input_len`]) with the BEV input of up to T sweeps, each given with its
 /// transform into the newest sensor frame, newest first. Missing sweeps leave zero channels.
+/// (A stream's frames are filled faster by a [`Bev`], which zeroes only what its last fill
+/// wrote.)
+pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f32]) {
+    assert_eq!(out.len(), input_len(cfg), "BEV buffer has the wrong size");
+    // Every piece marked: the whole buffer is zeroed first, whatever it held.
+    fill(cfg, sweeps, out, &mut vec![1; pieces_len(cfg)]);
+}
+
+/// A stream's BEV input, kept from frame to frame with the row pieces its last fill wrote
+/// (see [`Dst`]), so that a fill zeroes those only instead of the whole input (9.8 MB for
+/// `default`). On a Sim4D `rare` sequence's frames, both ways in one process frame by frame in
+/// turn, medians of 45 frames in three runs: 3.52–3.53 ms against 4.09–4.12 with every piece
+/// zeroed.
+#[derive(Debug, Default)]
+pub struct Bev {
+    input: Vec<f32>,
+    /// Per row piece of the input: whether the last fill may have written there.
+    written: Vec<u8>,
+}
+
+impl Bev {
+    /// Fill the input with the BEV input of up to T sweeps, as [`voxelize`] does.
+    pub fn fill(&mut self, cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)]) {
+        if self.input.len() != input_len(cfg) || self.written.len() != pieces_len(cfg) {
+            self.input.clear();
+            self.input.resize(input_len(cfg), 0.0);
+            self.written.clear();
+            self.written.resize(pieces_len(cfg), 0);
+        }
+        fill(cfg, sweeps, &mut self.input, &mut self.written);
+    }
+
+    /// The input of the last fill (T·Z × H × W; empty before the first).
+    pub fn input(&self) -> &[f32] {
+        &self.input
+    }
+}
+
+/// Zero every row piece of the sweep block `dst` marked in its marks (and the cell after each,
+/// inside its row), clearing the marks, in grid rows `rows` of each height bin.
+///
+/// # Safety
+/// As [`splat_band`]: `dst` is a sweep's block and marks, which no other task touches in rows
+/// `rows`.
+unsafe fn zero_marked(cfg: &ModelConfig, dst: Dst, rows: std::ops::Range<usize>) {
+    let (h, w) = (cfg.grid_h(), cfg.grid_w());
+    let per_row = pieces_per_row(w);
+    for zy in (0..cfg.z_bins).flat_map(|zi| rows.clone().map(move |y| zi * h + y)) {
+        // SAFETY: row zy of the block and of its marks, this task's alone.
+        let (row, marks) = unsafe {
+            (
+                std::slice::from_raw_parts_mut(dst.out.add(zy * w), w),
+                std::slice::from_raw_parts_mut(dst.marks.add(zy * per_row), per_row),
+            )
+        };
+        let mut k = 0;
+        while k < per_row {
+            if marks[k] == 0 {
+                k += 1;
+                continue;
+            }
+            // A run of marked pieces, zeroed as one.
+            let first = k;
+            while k < per_row && marks[k] != 0 {
+                marks[k] = 0;
+                k += 1;
+            }
+            row[first * PIECE..(k * PIECE + 1).min(w)].fill(0.0);
+        }
+    }
+}
+
+/// [`voxelize`] into `out`, where only the row pieces marked in `marks` (and the cell after
+/// each) may be non-zero; on return `marks` holds the pieces this fill wrote.
 ///
 /// Work is split over the pool's P threads without scanning a sweep twice where it can be
 /// helped: thread j splats whole sweeps j, j + P, … of the first ⌊T/P⌋·P, and row band j (of P)
-/// of each sweep left over, so that every thread gets the same number of points.
-pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f32]) {
-    let block = cfg.z_bins * cfg.grid_h() * cfg.grid_w();
+/// of each sweep left over, so that every thread gets the same number of points. Each task
+/// zeroes what it is about to splat into, while it stays in cache.
+fn fill(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f32], marks: &mut [u8]) {
+    let (h, w, z) = (cfg.grid_h(), cfg.grid_w(), cfg.z_bins);
+    let block = z * h * w;
+    let block_marks = z * h * pieces_per_row(w);
     assert_eq!(
         out.len(),
         block * cfg.sweeps,
         "BEV buffer has the wrong size"
     );
+    assert_eq!(
+        marks.len(),
+        block_marks * cfg.sweeps,
+        "BEV marks have the wrong size"
+    );
     let t_count = sweeps.len().min(cfg.sweeps);
-    // Blocks without a sweep are zeroed here; each other block is zeroed by the task that
-    // splats into it, just before, while it stays in cache.
-    out[t_count * block..]
-        .par_chunks_mut(1 << 16)
-        .for_each(|c| c.fill(0.0));
-    let (h, w) = (cfg.grid_h(), cfg.grid_w());
     #[derive(Clone, Copy)]
-    struct Block(*mut f32);
-    // SAFETY: tasks write disjoint (sweep, row band) parts of the buffer.
-    unsafe impl Send for Block {}
-    unsafe impl Sync for Block {}
-    impl Block {
-        fn at(self, offset: usize) -> *mut f32 {
-            // SAFETY: offsets are sweep blocks inside `out`.
-            unsafe { self.0.add(offset) }
+    struct Base(Dst);
+    // SAFETY: tasks write disjoint (sweep, row band) parts of the buffer and of its marks.
+    unsafe impl Send for Base {}
+    unsafe impl Sync for Base {}
+    impl Base {
+        /// Sweep t's block and marks.
+        fn at(self, t: usize, block: usize, block_marks: usize) -> Dst {
+            // SAFETY: t < T, so both offsets are inside the buffers.
+            unsafe {
+                Dst {
+                    out: self.0.out.add(t * block),
+                    marks: self.0.marks.add(t * block_marks),
+                }
+            }
         }
     }
-    let base = Block(out.as_mut_ptr());
+    let base = Base(Dst {
+        out: out.as_mut_ptr(),
+        marks: marks.as_mut_ptr(),
+    });
+    // Blocks without a sweep are zeroed here (they are clean but in a stream's first frames).
+    for t in t_count..cfg.sweeps {
+        // SAFETY: block t, on this thread alone.
+        unsafe { zero_marked(cfg, base.at(t, block, block_marks), 0..h) };
+    }
     let threads = rayon::current_num_threads().clamp(1, h);
     let whole = t_count / threads * threads;
     let band = h.div_ceil(threads);
     let splat = |t: usize, rows: std::ops::Range<usize>| {
         let (points, to_newest) = sweeps[t];
-        let dst = base.at(t * block);
+        let dst = base.at(t, block, block_marks);
         // SAFETY: block t, and only rows `rows` of it: whole sweeps go to one thread, and the
         // bands of a shared sweep are disjoint.
         unsafe {
-            for z in 0..cfg.z_bins {
-                let plane = dst.add((z * h + rows.start) * w);
-                std::ptr::write_bytes(plane, 0, rows.len() * w);
-            }
+            zero_marked(cfg, dst, rows.clone());
             if to_newest == Pose::IDENTITY {
                 splat_band(cfg, points, None, dst, rows);
             } else {
@@ -496,14 +628,23 @@ mod tests {
             let (s, c) = 0.3f32.sin_cos();
             let moved = [[c, -s, 0.0, 1.5], [s, c, 0.0, -0.7], [0.0, 0.0, 1.0, 0.1]];
             let block = z * h * w;
+            let block_marks = z * h * pieces_per_row(w);
             for to_newest in [None, Some(&moved)] {
                 for rows in [0..h, 0..h / 2, h / 3..h] {
-                    let mut got = vec![0.0f32; block];
-                    let mut want = vec![0.0f32; block];
-                    // SAFETY: one Z×H×W block each, written by this thread alone.
+                    let (mut got, mut got_marks) = (vec![0.0f32; block], vec![0u8; block_marks]);
+                    let (mut want, mut want_marks) = (vec![0.0f32; block], vec![0u8; block_marks]);
+                    let dst = |out: &mut Vec<f32>, marks: &mut Vec<u8>| Dst {
+                        out: out.as_mut_ptr(),
+                        marks: marks.as_mut_ptr(),
+                    };
+                    // SAFETY: one Z×H×W block and its marks each, written by this thread alone.
                     unsafe {
-                        splat_band(&cfg, &pts, to_newest, got.as_mut_ptr(), rows.clone());
-                        splat_band_scalar(&cfg, &pts, to_newest, want.as_mut_ptr(), rows.clone());
+                        let (g, w) = (
+                            dst(&mut got, &mut got_marks),
+                            dst(&mut want, &mut want_marks),
+                        );
+                        splat_band(&cfg, &pts, to_newest, g, rows.clone());
+                        splat_band_scalar(&cfg, &pts, to_newest, w, rows.clone());
                     }
                     assert!(want.iter().sum::<f32>() > 100.0, "most points land");
                     let differ = got
@@ -512,6 +653,7 @@ mod tests {
                         .filter(|(a, b)| a.to_bits() != b.to_bits())
                         .count();
                     assert_eq!(differ, 0, "{} rows {rows:?}", cfg.name);
+                    assert_eq!(got_marks, want_marks, "{} rows {rows:?}: marks", cfg.name);
                 }
             }
         }
@@ -533,5 +675,82 @@ mod tests {
         let s1: f32 = out[block..2 * block].iter().sum();
         assert_eq!(s0, 0.0);
         assert!((s1 - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_stream_s_fills_zero_what_the_last_wrote_and_match_a_fresh_buffer() {
+        // A stream's frames with 3, 1, 3, 2 and 3 sweeps, moving clouds (some points outside
+        // the region, some on its edges), on 1, 2 and 4 threads: each fill is the fresh
+        // voxelization of its sweeps, to the bit, and a cell it leaves zero is 0.0.
+        let mut cfg = ModelConfig::tiny();
+        cfg.sweeps = 3;
+        let roi = cfg.roi;
+        let mut rng = crate::rng::SplitMix64::new(29);
+        let span = |r: [f32; 2], t: f64| r[0] + (r[1] - r[0]) * t as f32;
+        let mut cloud = |n: usize, c: f64| -> Vec<[f32; 3]> {
+            let mut pts: Vec<[f32; 3]> = (0..n)
+                .map(|_| {
+                    // Points in a clump around c of the region, and a few across it.
+                    let t = |rng: &mut crate::rng::SplitMix64| {
+                        (c + rng.range(-0.2, 0.2)).clamp(-0.05, 1.05)
+                    };
+                    [
+                        span(roi.x, t(&mut rng)),
+                        span(roi.y, t(&mut rng)),
+                        span(roi.z, rng.range(-0.05, 1.05)),
+                    ]
+                })
+                .collect();
+            pts.extend([
+                [roi.x[0], roi.y[0], roi.z[0]],
+                [roi.x[1] - 1e-3, roi.y[1] - 1e-3, 0.0],
+                [roi.x[0] + 0.5 * cfg.voxel_size, 0.0, 0.0],
+            ]);
+            pts
+        };
+        let clouds: Vec<Vec<[f32; 3]>> = [0.2, 0.5, 0.8, 0.35, 0.65]
+            .iter()
+            .map(|&c| cloud(2001, c))
+            .collect();
+        let pose = |yaw: f64, x: f64| {
+            let (s, c) = yaw.sin_cos();
+            Pose::from_row_major(&[
+                c, -s, 0.0, x, s, c, 0.0, -x, 0.0, 0.0, 1.0, 0.1, 0.0, 0.0, 0.0, 1.0,
+            ])
+            .unwrap()
+        };
+        let frames: [&[usize]; 5] = [&[0, 1, 2], &[3], &[4, 0, 1], &[2, 3], &[1, 4, 0]];
+        for threads in [1, 2, 4] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut bev = Bev::default();
+            for (f, which) in frames.iter().enumerate() {
+                let sweeps: Vec<(&[[f32; 3]], Pose)> = which
+                    .iter()
+                    .enumerate()
+                    .map(|(t, &c)| {
+                        let p = if t == 0 {
+                            Pose::IDENTITY
+                        } else {
+                            pose(0.1 * (f + t) as f64, 0.5 * t as f64)
+                        };
+                        (&clouds[c][..], p)
+                    })
+                    .collect();
+                pool.install(|| bev.fill(&cfg, &sweeps));
+                let mut want = vec![f32::NAN; input_len(&cfg)];
+                voxelize(&cfg, &sweeps, &mut want);
+                assert!(want.iter().sum::<f32>() > 1000.0 * which.len() as f32);
+                let differ = bev
+                    .input()
+                    .iter()
+                    .zip(&want)
+                    .filter(|(a, b)| a.to_bits() != b.to_bits())
+                    .count();
+                assert_eq!(differ, 0, "{threads} threads, frame {f}");
+            }
+        }
     }
 }

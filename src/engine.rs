@@ -204,7 +204,7 @@ pub struct Session {
     inference: InferenceConfig,
     history: History,
     /// The BEV input, reused from frame to frame.
-    input: Vec<f32>,
+    bev: bev::Bev,
     /// Return each point's embedding φ with the segmentation (evaluation, ablations).
     keep_embeddings: bool,
     /// DBSCAN's working memory, reused from frame to frame.
@@ -228,7 +228,7 @@ impl Session {
         let inference = model.config.inference.clone();
         Self {
             history: History::new(model.config.sweeps),
-            input: Vec::new(),
+            bev: bev::Bev::default(),
             keep_embeddings: false,
             dbscan: Dbscan::default(),
             clusters: Clusters::default(),
@@ -279,7 +279,7 @@ impl Session {
 
     /// The BEV input of the last `segment` (T·Z × H × W; empty before the first).
     pub fn input(&self) -> &[f32] {
-        &self.input
+        self.bev.input()
     }
 
     /// Threads `segment` runs on.
@@ -338,12 +338,11 @@ impl Session {
             .iter()
             .map(|(s, pose)| (s.points.as_slice(), *pose))
             .collect();
-        self.input.resize(bev::input_len(cfg), 0.0);
-        bev::voxelize(cfg, &sweeps, &mut self.input);
+        self.bev.fill(cfg, &sweeps);
         let t_vox = Instant::now();
 
         // 2. Network.
-        model.forward_into(&self.input, &mut self.ws)?;
+        model.forward_into(self.bev.input(), &mut self.ws)?;
         let raw = &self.ws;
         let t_net = Instant::now();
 
