@@ -125,8 +125,10 @@ pub struct Dbscan {
     grid: Grid,
     /// Where border-only points may find a core (see [`NearCores`]).
     near_cores: NearCores,
-    /// The border-only points near a core's column, with their cells, in cell order.
-    border_cells: Vec<([i64; 3], u32)>,
+    /// The border-only points near a core's column, with their cells, in cell order; and the
+    /// radix sort's buffers that put them in that order.
+    border_cells: [Vec<([i64; 3], u32)>; 2],
+    border_keys: [Vec<(u64, u32)>; 2],
     /// Where packed cells' columns fit a dense table (see [`ColumnTable`]), its buffers.
     columns: ColumnTable,
     /// Per cell: its first core's sorted position (or [`NO_CORE`]), and whether all its cores
@@ -268,14 +270,13 @@ impl Dbscan {
             // The packed keys' order is the cells' lexicographic order, and the (key, index)
             // pairs sort by radix (the 32-byte (cell, index) sort is for the rest).
             let shifts = [bits[1] + bits[2], bits[2], 0];
-            let pack = |c: &[i64; 3]| {
-                (0..3).fold(0u64, |key, a| {
-                    key | ((c[a] - lo[a] + REACH as i64) as u64) << shifts[a]
-                })
-            };
+            let grid = self.grid;
             self.keys.clear();
-            self.keys
-                .par_extend(self.coords.par_iter().map(|(c, i)| (pack(c), *i)));
+            self.keys.par_extend(
+                self.coords
+                    .par_iter()
+                    .map(|(c, i)| (grid.key(c, shifts), *i)),
+            );
             radix_sort(&mut self.keys, &mut self.keys_tmp, bits.iter().sum());
             self.index.par_extend(self.keys.par_iter().map(|&(_, i)| i));
             let mut cells = match std::mem::take(&mut self.cells) {
@@ -705,7 +706,8 @@ impl Dbscan {
         let n = self.index.len();
         let mut labels = std::mem::take(&mut self.labels);
         let mut near = std::mem::take(&mut self.near_cores);
-        let mut by_cell = std::mem::take(&mut self.border_cells);
+        let [mut by_cell, mut unsorted] = std::mem::take(&mut self.border_cells);
+        let [mut keys, mut keys_tmp] = std::mem::take(&mut self.border_keys);
         near.build(self);
         let (this, stride, near_ref) = (&*self, padded(dim), &near);
         labels[n..].fill(NOISE);
@@ -716,7 +718,25 @@ impl Dbscan {
                 near_ref.is_near(cell).then_some((cell, i as u32))
             }),
         );
-        by_cell.par_sort_unstable();
+        match (&this.cells, near.is_built()) {
+            // In cell order by radix on their packed keys (which every cell near a core's
+            // column has: see `NearCores::is_near`), stable, so ties stay in index order: on
+            // a Sim4D frame's 5.5k, 0.09 ms against 0.32 for the comparison sort (the median
+            // of 45 frames, both in one process, frame by frame in turn).
+            (Cells::Packed { shifts, .. }, true) => {
+                keys.clear();
+                keys.extend(
+                    (by_cell.iter().enumerate())
+                        .map(|(k, (c, _))| (this.grid.key(c, *shifts), k as u32)),
+                );
+                let top = keys.iter().map(|k| k.0).max().unwrap_or(0);
+                radix_sort(&mut keys, &mut keys_tmp, u64::BITS - top.leading_zeros());
+                std::mem::swap(&mut by_cell, &mut unsorted);
+                by_cell.clear();
+                by_cell.extend(keys.iter().map(|&(_, k)| unsorted[k as usize]));
+            }
+            _ => by_cell.par_sort_unstable(),
+        }
         let found: Vec<i32> = by_cell
             .par_chunks(256)
             .flat_map_iter(|chunk| {
@@ -744,7 +764,8 @@ impl Dbscan {
         }
         self.labels = labels;
         self.near_cores = near;
-        self.border_cells = by_cell;
+        self.border_cells = [by_cell, unsorted];
+        self.border_keys = [keys, keys_tmp];
     }
 
     /// The lowest cluster label among the core points within eps of `p` (padded) in `cells`,
@@ -857,7 +878,9 @@ struct NearCores {
     /// Per x field, per y field; empty where no map was made (any point may be near).
     map: Vec<bool>,
     y_len: usize,
-    lo: [i64; 2],
+    /// The fields' lowest cells (the grid's lowest less REACH), and the highest z field.
+    lo: [i64; 3],
+    z_top: i64,
 }
 
 impl NearCores {
@@ -872,7 +895,8 @@ impl NearCores {
         }
         self.map.resize(x_len * y_len, false);
         self.y_len = y_len;
-        self.lo = [d.grid.lo[0] - REACH as i64, d.grid.lo[1] - REACH as i64];
+        self.lo = d.grid.lo.map(|lo| lo - REACH as i64);
+        self.z_top = d.grid.top[2];
         for (&key, &(rep, _)) in keys.iter().zip(&d.cell_state) {
             if rep == NO_CORE {
                 continue;
@@ -884,15 +908,22 @@ impl NearCores {
         }
     }
 
+    /// Whether a map was made: then every cell [`Self::is_near`] passes has its three fields
+    /// in range, and so a packed key.
+    fn is_built(&self) -> bool {
+        !self.map.is_empty()
+    }
+
     /// Whether cell `c` may have a core within REACH cells.
     #[inline]
     fn is_near(&self, c: [i64; 3]) -> bool {
         if self.map.is_empty() {
             return true;
         }
-        let (x, y) = (c[0].wrapping_sub(self.lo[0]), c[1].wrapping_sub(self.lo[1]));
+        let [x, y, z] = std::array::from_fn(|a| c[a].wrapping_sub(self.lo[a]));
         (0..(self.map.len() / self.y_len) as i64).contains(&x)
             && (0..self.y_len as i64).contains(&y)
+            && (0..=self.z_top).contains(&z)
             && self.map[x as usize * self.y_len + y as usize]
     }
 }
@@ -912,6 +943,14 @@ struct Grid {
 }
 
 impl Grid {
+    /// The packed key of cell `c` (see `Dbscan::sort`), whose fields must be in range.
+    #[inline]
+    fn key(&self, c: &[i64; 3], shifts: [u32; 3]) -> u64 {
+        (0..3).fold(0u64, |key, a| {
+            key | ((c[a] - self.lo[a] + REACH as i64) as u64) << shifts[a]
+        })
+    }
+
     /// The cell of a point (its coordinates on the grid axes, 0 on the missing ones).
     #[inline]
     fn cell(&self, p: &[f32]) -> [i64; 3] {
@@ -1500,6 +1539,35 @@ mod tests {
             .to_vec();
         assert!(matches!(d.cells, Cells::Wide(_)));
         assert_eq!(got, reference_with_borders(&main, &third, 3, 0.05, 4));
+    }
+
+    #[test]
+    fn border_only_points_just_past_the_grid_s_ends_find_their_cores() {
+        // A cluster on a 3 × 3 × 3 lattice 0.1 apart (eps 0.25): the grid's cells span it, and
+        // border-only points beyond its ends on each axis, 0.24 and 0.26 from its nearest
+        // point, lie in the cells REACH past the last sorted one, or one more: the first join,
+        // the second are noise.
+        let eps = 0.25;
+        let lattice: Vec<f32> = (0..27)
+            .flat_map(|i| [i % 3, i / 3 % 3, i / 9].map(|c| 0.1 * c as f32))
+            .collect();
+        let mut border = Vec::new();
+        for axis in 0..3 {
+            for (from, sign) in [(0.0, -1.0), (0.2, 1.0)] {
+                for gap in [0.24, 0.26] {
+                    let mut p = [0.1f32; 3];
+                    p[axis] = from + sign * gap;
+                    border.extend(p);
+                }
+            }
+        }
+        let got = Dbscan::default()
+            .run_with_borders(&lattice, &border, 3, eps, 4)
+            .unwrap()
+            .to_vec();
+        assert_eq!(got, reference_with_borders(&lattice, &border, 3, eps, 4));
+        assert_eq!(&got[..27], &[0; 27]);
+        assert_eq!(&got[27..], &[0, NOISE].repeat(6));
     }
 
     #[test]
