@@ -662,24 +662,33 @@ fn add_unknown_instances(
     min_unknown_points: usize,
     clusters: &mut Clusters,
 ) {
-    // Members by cluster: a counting sort of the labelled points, in their order.
+    // Members by cluster: a counting sort of the labelled points, in their order, run by run
+    // of equal labels (14 long on average on a Sim4D frame). Point by point, each count and
+    // each slot waited on the one before it in memory: 0.25 ms against 0.14 for a frame's 46k
+    // labels, at the median of 45 frames, both in one process, frame by frame in turn.
     let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
     let Clusters { start, members } = clusters;
     start.clear();
     start.resize(n_clusters + 1, 0);
-    for &l in labels.iter().filter(|&&l| l != NOISE) {
-        start[l as usize + 1] += 1;
+    let runs = || labels.chunk_by(|a, b| a == b);
+    for run in runs().filter(|run| run[0] != NOISE) {
+        start[run[0] as usize + 1] += run.len();
     }
     for c in 0..n_clusters {
         start[c + 1] += start[c];
     }
     members.resize(start[n_clusters], 0);
-    for (k, &l) in labels.iter().enumerate() {
-        if l != NOISE {
+    let mut k = 0;
+    for run in runs() {
+        if run[0] != NOISE {
             // start[l] is the next free slot of cluster l until the fill is done.
-            members[start[l as usize]] = k as u32;
-            start[l as usize] += 1;
+            let at = &mut start[run[0] as usize];
+            for (m, k) in members[*at..*at + run.len()].iter_mut().zip(k..) {
+                *m = k;
+            }
+            *at += run.len();
         }
+        k += run.len() as u32;
     }
     // Each start moved to its cluster's end, which is where the next one starts.
     start.rotate_right(1);
