@@ -172,6 +172,40 @@ struct Clusters {
     /// Positions (in the unknown points' order) of the clustered points, cluster after
     /// cluster.
     members: Vec<u32>,
+    /// The clusters that became instances, in their order.
+    kept: Vec<usize>,
+}
+
+impl Clusters {
+    /// Each kept cluster's members as indices into the region's points, ascending: `unknown`
+    /// maps positions to them, ascending in its first `clustered` entries and in the rest.
+    fn region_members(&self, unknown: &[u32], clustered: usize) -> Vec<Vec<u32>> {
+        (self.kept.iter())
+            .map(|&c| {
+                let m = &self.members[self.start[c]..self.start[c + 1]];
+                // Positions ascend within a cluster: its DBSCAN points, then its ground ones,
+                // each ascending in the region too; the two runs are merged.
+                let (a, b) = m.split_at(m.partition_point(|&k| (k as usize) < clustered));
+                let region = |k: &u32| unknown[*k as usize];
+                let (mut a, mut b) = (
+                    a.iter().map(region).peekable(),
+                    b.iter().map(region).peekable(),
+                );
+                let mut out = Vec::with_capacity(m.len());
+                while let Some(&x) = a.peek() {
+                    match b.next_if(|&y| y < x) {
+                        Some(y) => out.push(y),
+                        None => {
+                            out.push(x);
+                            a.next();
+                        }
+                    }
+                }
+                out.extend(b);
+                out
+            })
+            .collect()
+    }
 }
 
 /// Entries per chunk of the filters that run on the pool.
@@ -524,7 +558,7 @@ impl Session {
         // DBSCAN runs (which leaves threads idle in its serial steps).
         let fr = &*fr;
         let dbscan = &mut self.dbscan;
-        let (labels, mut seg) = rayon::join(
+        let (labels, (mut seg, mut members)) = rayon::join(
             || {
                 let (objects, ground) = fr.features.split_at(clustered * (3 + f));
                 dbscan.run_with_borders(
@@ -553,7 +587,11 @@ impl Session {
             &mut self.clusters,
         );
         if let Some(rule) = &inf.absorption {
-            fragments::absorb(&mut seg, &fr.pts, &fr.idx, rule);
+            // The members as the stages found them: listed again from the region's labels,
+            // the absorption took 0.633–0.643 ms at the median of 45 frames against
+            // 0.454–0.469 (two runs, both ways in one process, frame by frame in turn).
+            members.extend(self.clusters.region_members(&fr.unknown, clustered));
+            fragments::absorb_listed(&mut seg, &fr.pts, &fr.idx, members, rule);
         }
         let t_end = Instant::now();
 
@@ -583,8 +621,9 @@ impl Session {
     }
 }
 
-/// Per-point classes from the association, and the thing instances (in anchor order, ids from
-/// 1) with their points' instance ids; [`add_unknown_instances`] adds the unknown ones.
+/// Per-point classes from the association, and the thing instances (in anchor order, ids
+/// from 1) with their points' instance ids; [`add_unknown_instances`] adds the unknown ones.
+/// With them, the members of each instance (indices into `pts`, ascending).
 fn assemble_things(
     cfg: &ModelConfig,
     num_input: usize,
@@ -592,7 +631,7 @@ fn assemble_things(
     input_index: &[u32],
     anchors: &[Anchor],
     assoc: &[Association],
-) -> Segmentation {
+) -> (Segmentation, Vec<Vec<u32>>) {
     let mut class_ids = vec![CLASS_IGNORED; num_input];
     let mut instance_ids = vec![0u32; num_input];
     let num_things = cfg.num_things();
@@ -633,7 +672,8 @@ fn assemble_things(
             instance_ids[input_index[i as usize] as usize] = id;
         }
     }
-    Segmentation {
+    thing_members.retain(|m| !m.is_empty());
+    let seg = Segmentation {
         class_ids,
         instance_ids,
         instances,
@@ -641,7 +681,8 @@ fn assemble_things(
         num_anchors: 0,
         num_prototypes: 0,
         embeddings: None,
-    }
+    };
+    (seg, thing_members)
 }
 
 /// Add the unknown clusters of at least `min_unknown_points` points to `seg` as instances,
@@ -667,7 +708,11 @@ fn add_unknown_instances(
     // each slot waited on the one before it in memory: 0.25 ms against 0.14 for a frame's 46k
     // labels, at the median of 45 frames, both in one process, frame by frame in turn.
     let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
-    let Clusters { start, members } = clusters;
+    let Clusters {
+        start,
+        members,
+        kept,
+    } = clusters;
     start.clear();
     start.resize(n_clusters + 1, 0);
     let runs = || labels.chunk_by(|a, b| a == b);
@@ -724,11 +769,41 @@ fn add_unknown_instances(
             Some((c, instance))
         })
         .collect();
+    kept.clear();
     for (c, mut instance) in found {
+        kept.push(c);
         instance.id = seg.instances.len() as u32 + 1;
         for &k in &members[start[c]..start[c + 1]] {
             seg.instance_ids[input_index[unknown[k as usize] as usize] as usize] = instance.id;
         }
         seg.instances.push(instance);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kept_clusters_list_their_region_points_in_order() {
+        // The unknown points: DBSCAN's first (region points 2, 5, 9, 12, 20), then the ground
+        // ones (region points 1, 6, 10, 30). Cluster 0 holds positions 0, 2, 3, 5, 7 (region 2,
+        // 9, 12, 1, 10), cluster 1 positions 1, 4, 6, 8 (region 5, 20, 6, 30), cluster 2 none
+        // of the ground ones; only clusters 0 and 2 were kept.
+        let unknown = [2, 5, 9, 12, 20, 1, 6, 10, 30];
+        let clusters = Clusters {
+            start: vec![0, 5, 9, 10],
+            members: vec![0, 2, 3, 5, 7, 1, 4, 6, 8, 4],
+            kept: vec![0, 2],
+        };
+        assert_eq!(
+            clusters.region_members(&unknown, 5),
+            [vec![1, 2, 9, 10, 12], vec![20]]
+        );
+        let clusters = Clusters {
+            kept: vec![1],
+            ..clusters
+        };
+        assert_eq!(clusters.region_members(&unknown, 5), [vec![5, 6, 20, 30]]);
     }
 }

@@ -33,47 +33,70 @@ pub fn absorb(
     input_index: &[u32],
     rule: &Absorption,
 ) -> usize {
-    let n = seg.instances.len();
-    if !seg.instances.iter().any(|i| i.is_unknown) || seg.instances.iter().all(|i| i.is_unknown) {
+    if !mixed(seg) {
         return 0;
     }
-    // Members of each instance (indices into `pts`, in order), and their bounding boxes: the
-    // threads list pieces of the region's points and box them as they go (a pass of its own
-    // over the members, on one thread, took 0.18–0.23 ms of a bench frame's 0.6–1.3), and the
-    // pieces' lists and boxes are joined. Four pieces a thread, since the members do not
-    // spread evenly over the points: a Sim4D sweep's two halves held 17k and 36k, and the
-    // listing took 0.545 ms at the median of 45 frames in four pieces a thread against 0.593 in
-    // one (eight: level with four), in one process, frame by frame in turn.
+    let n = seg.instances.len();
+    // Members of each instance, listed by the threads in pieces of the region's points and
+    // joined. Four pieces a thread, since the members do not spread evenly over the points: a
+    // Sim4D sweep's two halves held 17k and 36k, and the listing took 0.545 ms at the median
+    // of 45 frames in four pieces a thread against 0.593 in one (eight: level with four), in
+    // one process, frame by frame in turn.
     let piece = input_index
         .len()
         .div_ceil(4 * rayon::current_num_threads())
         .max(1);
-    let pieces: Vec<(Vec<Vec<u32>>, Vec<Bounds>)> = (input_index.par_chunks(piece).enumerate())
+    let pieces: Vec<Vec<Vec<u32>>> = (input_index.par_chunks(piece).enumerate())
         .map(|(c, idx)| {
             let mut members: Vec<Vec<u32>> = vec![Vec::new(); n];
-            let mut bounds = vec![Bounds::EMPTY; n];
             for (i, &o) in idx.iter().enumerate() {
                 let id = seg.instance_ids[o as usize];
                 if id != 0 {
-                    let at = c * piece + i;
-                    members[id as usize - 1].push(at as u32);
-                    bounds[id as usize - 1].add(&pts[at]);
+                    members[id as usize - 1].push((c * piece + i) as u32);
                 }
             }
-            (members, bounds)
+            members
         })
         .collect();
-    let mut members: Vec<Vec<u32>> = (0..n)
+    let members: Vec<Vec<u32>> = (0..n)
         .map(|k| {
-            let mut m = Vec::with_capacity(pieces.iter().map(|p| p.0[k].len()).sum());
+            let mut m = Vec::with_capacity(pieces.iter().map(|p| p[k].len()).sum());
             for p in &pieces {
-                m.extend_from_slice(&p.0[k]);
+                m.extend_from_slice(&p[k]);
             }
             m
         })
         .collect();
-    let bounds: Vec<Bounds> = (0..n)
-        .map(|k| (pieces.iter()).fold(Bounds::EMPTY, |b, p| b.union(&p.1[k])))
+    absorb_listed(seg, pts, input_index, members, rule)
+}
+
+/// Whether `seg` has both known-thing and unknown instances, without which none joins.
+fn mixed(seg: &Segmentation) -> bool {
+    seg.instances.iter().any(|i| i.is_unknown) && !seg.instances.iter().all(|i| i.is_unknown)
+}
+
+/// [`absorb`] given the members of each instance, in its order: indices into `pts`, ascending
+/// (the pipeline has them from its stages, and need not list them again from the labels).
+pub fn absorb_listed(
+    seg: &mut Segmentation,
+    pts: &[[f32; 3]],
+    input_index: &[u32],
+    mut members: Vec<Vec<u32>>,
+    rule: &Absorption,
+) -> usize {
+    let n = seg.instances.len();
+    assert_eq!(members.len(), n, "a member list per instance");
+    if !mixed(seg) {
+        return 0;
+    }
+    let bounds: Vec<Bounds> = members
+        .par_iter()
+        .map(|m| {
+            m.iter().fold(Bounds::EMPTY, |mut b, &i| {
+                b.add(&pts[i as usize]);
+                b
+            })
+        })
         .collect();
     let sizes: Vec<usize> = members.iter().map(Vec::len).collect();
     let unknown = |k: usize| seg.instances[k].is_unknown;
@@ -214,14 +237,6 @@ impl Bounds {
         for ((lo, hi), v) in self.lo.iter_mut().zip(&mut self.hi).zip(p) {
             *lo = lo.min(*v);
             *hi = hi.max(*v);
-        }
-    }
-
-    /// The box of both boxes' points.
-    fn union(&self, o: &Self) -> Self {
-        Self {
-            lo: std::array::from_fn(|a| self.lo[a].min(o.lo[a])),
-            hi: std::array::from_fn(|a| self.hi[a].max(o.hi[a])),
         }
     }
 
