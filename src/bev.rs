@@ -317,12 +317,16 @@ pub struct Bev {
     input: Vec<f32>,
     /// Per row piece of the input: whether the last fill may have written there.
     written: Vec<u8>,
+    /// The grid of the last fill (T, Z, H, W): another starts from zeros.
+    grid: [usize; 4],
 }
 
 impl Bev {
     /// Fill the input with the BEV input of up to T sweeps, as [`voxelize`] does.
     pub fn fill(&mut self, cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)]) {
-        if self.input.len() != input_len(cfg) || self.written.len() != pieces_len(cfg) {
+        let grid = [cfg.sweeps, cfg.z_bins, cfg.grid_h(), cfg.grid_w()];
+        if self.grid != grid {
+            self.grid = grid;
             self.input.clear();
             self.input.resize(input_len(cfg), 0.0);
             self.written.clear();
@@ -414,7 +418,8 @@ fn fill(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f32], mark
         out: out.as_mut_ptr(),
         marks: marks.as_mut_ptr(),
     });
-    // Blocks without a sweep are zeroed here (they are clean but in a stream's first frames).
+    // Blocks without a sweep are zeroed here (clean, unless the history was shorter than at
+    // the last fill, as after a reset).
     for t in t_count..cfg.sweeps {
         // SAFETY: block t, on this thread alone.
         unsafe { zero_marked(cfg, base.at(t, block, block_marks), 0..h) };
@@ -751,6 +756,19 @@ mod tests {
                     .count();
                 assert_eq!(differ, 0, "{threads} threads, frame {f}");
             }
+            // Another grid (two sweeps) starts from zeros.
+            let mut two = cfg.clone();
+            two.sweeps = 2;
+            let sweeps = [(&clouds[0][..], Pose::IDENTITY)];
+            pool.install(|| bev.fill(&two, &sweeps));
+            let mut want = vec![f32::NAN; input_len(&two)];
+            voxelize(&two, &sweeps, &mut want);
+            assert_eq!(bev.input().len(), want.len());
+            assert!(bev
+                .input()
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
         }
     }
 }
