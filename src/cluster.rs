@@ -721,8 +721,8 @@ impl Dbscan {
         match (&this.cells, near.is_built()) {
             // In cell order by radix on their packed keys (which every cell near a core's
             // column has: see `NearCores::is_near`), stable, so ties stay in index order: on
-            // a Sim4D frame's 5.5k, 0.09 ms against 0.32 for the comparison sort (the median
-            // of 45 frames, both in one process, frame by frame in turn).
+            // a Sim4D frame's 5.5k, 0.09 ms against 0.32 for the comparison sort (the means of
+            // 22 frames each way, both in one process, frame by frame in turn).
             (Cells::Packed { shifts, .. }, true) => {
                 keys.clear();
                 keys.extend(

@@ -705,8 +705,9 @@ fn add_unknown_instances(
 ) {
     // Members by cluster: a counting sort of the labelled points, in their order, run by run
     // of equal labels (14 long on average on a Sim4D frame). Point by point, each count and
-    // each slot waited on the one before it in memory: 0.25 ms against 0.14 for a frame's 46k
-    // labels, at the median of 45 frames, both in one process, frame by frame in turn.
+    // each slot waited on the one before it in memory: with the slots filled point by point,
+    // the sort of a frame's 46k labels took 0.23–0.25 ms against 0.14 run by run (the
+    // means of 22 frames each way in four runs, both in one process, frame by frame in turn).
     let n_clusters = labels.iter().copied().max().map_or(0, |m| (m + 1) as usize);
     let Clusters {
         start,
