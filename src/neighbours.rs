@@ -22,9 +22,10 @@ const MIN_CELLS: usize = 256;
 /// call.
 #[derive(Debug, Default)]
 pub struct PlaneCells {
-    x0: f32,
-    y0: f32,
-    cell: f32,
+    /// The cells' origin and side, in f64 (see [`Self::build`]).
+    x0: f64,
+    y0: f64,
+    cell: f64,
     nx: usize,
     ny: usize,
     /// Where each cell's points start in `entries` (one more entry closes the last).
@@ -60,16 +61,21 @@ impl PlaneCells {
             }
         }
         let most = (CELLS_PER_POINT * self.given.len()).max(MIN_CELLS);
-        let mut cell = radius.min(f32::MAX);
-        let span = |cell: f32, a: usize| ((hi[a] - lo[a]) / cell) as usize + 1;
-        while span(cell, 0).saturating_mul(span(cell, 1)) > most && cell < f32::MAX / 2.0 {
+        // A hair wider than the radius, and the cell coordinates in f64: two points whose f32
+        // distance is within the radius then never land two cells apart. (In f32, with cells
+        // of the radius, (x − x0) / cell of two points 0.15 apart floored two apart: 4 of 2M
+        // random pairs over ±40 m.)
+        let mut cell = (radius as f64 * (1.0 + 1e-5)).min(f32::MAX as f64);
+        let (lo, hi) = (lo.map(f64::from), hi.map(f64::from));
+        let span = |cell: f64, a: usize| ((hi[a] - lo[a]) / cell) as usize + 1;
+        while span(cell, 0).saturating_mul(span(cell, 1)) > most && cell < f32::MAX as f64 / 2.0 {
             cell *= 2.0;
         }
         let (nx, ny) = (span(cell, 0), span(cell, 1));
         (self.x0, self.y0, self.cell, self.nx, self.ny) = (lo[0], lo[1], cell, nx, ny);
         let cell_of = |p: &[f32; 3]| {
-            let x = (((p[0] - lo[0]) / cell) as usize).min(nx - 1);
-            let y = (((p[1] - lo[1]) / cell) as usize).min(ny - 1);
+            let x = (((p[0] as f64 - lo[0]) / cell) as usize).min(nx - 1);
+            let y = (((p[1] as f64 - lo[1]) / cell) as usize).min(ny - 1);
             (y * nx + x) as u32
         };
         self.cells.clear();
@@ -119,9 +125,12 @@ impl PlaneCells {
         if self.entries.is_empty() {
             return false;
         }
-        let (fx, fy) = ((p[0] - self.x0) / self.cell, (p[1] - self.y0) / self.cell);
+        let (fx, fy) = (
+            (p[0] as f64 - self.x0) / self.cell,
+            (p[1] as f64 - self.y0) / self.cell,
+        );
         // Beyond the cells next to the grid (or not finite): no point near.
-        let (nx, ny) = (self.nx as f32, self.ny as f32);
+        let (nx, ny) = (self.nx as f64, self.ny as f64);
         if !(fx >= -1.0 && fx < nx + 1.0 && fy >= -1.0 && fy < ny + 1.0) {
             return false;
         }
@@ -148,6 +157,37 @@ impl PlaneCells {
 mod tests {
     use super::*;
     use crate::lanes::sq_dist;
+
+    /// Points exactly the radius apart along x, in f32, whose cells' f32 coordinates, (x − x0)
+    /// / radius, floor two apart (found by a random search): each query still sees its point.
+    #[test]
+    fn a_point_the_radius_away_on_a_cell_edge_is_found() {
+        let radius = 0.15f32;
+        let pairs = [
+            (28.380001f32, 28.53f32),
+            (1.2299994, 1.3799994),
+            (10.230001, 10.380001),
+            (18.630003, 18.780003),
+        ];
+        // The grid starts at x = −39.87, and enough points keep its cells at the radius.
+        let mut points: Vec<[f32; 3]> = (0..40).map(|i| [-39.87 + i as f32, 0.0, 0.0]).collect();
+        points.extend(pairs.iter().map(|&(p, _)| [p, 0.0, 0.0]));
+        let mut grid = PlaneCells::default();
+        grid.build(
+            radius,
+            points.iter().enumerate().map(|(k, p)| (k as u32, *p)),
+        );
+        for (k, &(p, q)) in pairs.iter().enumerate() {
+            let q = [q, 0.0, 0.0];
+            assert!(sq_dist(&q, &[p, 0.0, 0.0]) <= radius * radius);
+            let mut seen = false;
+            grid.near(&q, |id, _| {
+                seen |= id as usize == 40 + k;
+                ControlFlow::Continue(())
+            });
+            assert!(seen, "the point at x = {p} from x = {}", q[0]);
+        }
+    }
 
     /// Every point within the radius of each query, by the grid and by brute force.
     #[test]
@@ -226,8 +266,8 @@ mod tests {
             (2, [0.5; 3]),
         ];
         grid.build(0.25, odd.into_iter());
-        // x: the one finite value; y: 0 to 1 m in cells of 0.25 m.
-        assert_eq!((grid.nx, grid.ny), (1, 5));
+        // x: the one finite value; y: 0 to 1 m in cells a hair over 0.25 m.
+        assert_eq!((grid.nx, grid.ny), (1, 4));
         grid.build(
             f32::INFINITY,
             [(0, [-1e30, 0.0, 0.0]), (1, [1e30, 0.0, 0.0])].into_iter(),
