@@ -77,7 +77,7 @@ fn mixed(seg: &Segmentation) -> bool {
 
 /// [`absorb`] given the members of each instance, in its order: indices into `pts`, ascending
 /// (the pipeline has them from its stages, and need not list them again from the labels).
-pub fn absorb_listed(
+pub(crate) fn absorb_listed(
     seg: &mut Segmentation,
     pts: &[[f32; 3]],
     input_index: &[u32],
@@ -326,6 +326,21 @@ mod tests {
             .iter()
             .map(|i| (i.id, i.class_id, i.num_points))
             .collect()
+    }
+
+    #[test]
+    fn members_given_as_listed_by_hand_absorb_as_the_labels_do() {
+        let (mut seg, pts, idx) = scene(5);
+        let mut given = seg.clone();
+        // The region's points 0..10, 21..25, 10..16 and 16..21, in the instances' order.
+        let members = [0..10, 21..25, 10..16, 16..21].map(|r| r.collect::<Vec<u32>>());
+        let r = rule(0.5, 0.0, 0.15);
+        assert_eq!(absorb(&mut seg, &pts, &idx, &r), 1);
+        assert_eq!(
+            absorb_listed(&mut given, &pts, &idx, members.to_vec(), &r),
+            1
+        );
+        assert_eq!(given, seg);
     }
 
     #[test]
