@@ -695,7 +695,8 @@ mod tests {
         let mut cloud = |n: usize, c: f64| -> Vec<[f32; 3]> {
             let mut pts: Vec<[f32; 3]> = (0..n)
                 .map(|_| {
-                    // Points in a clump around c of the region, and a few across it.
+                    // Points in a clump around c of the region across, at any height (some
+                    // below or above it).
                     let t = |rng: &mut crate::rng::SplitMix64| {
                         (c + rng.range(-0.2, 0.2)).clamp(-0.05, 1.05)
                     };
