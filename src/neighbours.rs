@@ -18,6 +18,16 @@ const CELLS_PER_POINT: usize = 16;
 /// Cells a grid may have whatever its number of points.
 const MIN_CELLS: usize = 256;
 
+/// Where `p` lies on the cells of side `cell` from `origin`, in cells (x, y): the one formula of
+/// both the build and the queries, so that they agree to the last bit.
+#[inline]
+fn cell_coords(p: &[f32; 3], origin: [f64; 2], cell: f64) -> [f64; 2] {
+    [
+        (p[0] as f64 - origin[0]) / cell,
+        (p[1] as f64 - origin[1]) / cell,
+    ]
+}
+
 /// Points (each with the caller's id) in row-major cells over their box, kept from call to
 /// call.
 #[derive(Debug, Default)]
@@ -74,8 +84,8 @@ impl PlaneCells {
         let (nx, ny) = (span(cell, 0), span(cell, 1));
         (self.x0, self.y0, self.cell, self.nx, self.ny) = (lo[0], lo[1], cell, nx, ny);
         let cell_of = |p: &[f32; 3]| {
-            let x = (((p[0] as f64 - lo[0]) / cell) as usize).min(nx - 1);
-            let y = (((p[1] as f64 - lo[1]) / cell) as usize).min(ny - 1);
+            let [fx, fy] = cell_coords(p, lo, cell);
+            let (x, y) = ((fx as usize).min(nx - 1), (fy as usize).min(ny - 1));
             (y * nx + x) as u32
         };
         self.cells.clear();
@@ -125,10 +135,7 @@ impl PlaneCells {
         if self.entries.is_empty() {
             return false;
         }
-        let (fx, fy) = (
-            (p[0] as f64 - self.x0) / self.cell,
-            (p[1] as f64 - self.y0) / self.cell,
-        );
+        let [fx, fy] = cell_coords(p, [self.x0, self.y0], self.cell);
         // Beyond the cells next to the grid (or not finite): no point near.
         let (nx, ny) = (self.nx as f64, self.ny as f64);
         if !(fx >= -1.0 && fx < nx + 1.0 && fy >= -1.0 && fy < ny + 1.0) {
