@@ -12,9 +12,10 @@
 //!
 //! It runs the layers whose output rows are not whole tiles of the direct kernel (interleaved
 //! calls, one layer at a time): `default`'s 64 → 96 at 40² took 0.68–0.69 of the direct
-//! kernel's time, its 32 → 64 at 80² 0.93–0.96. On rows of whole tiles the direct kernel was as
-//! fast or faster: `default`'s 24 → 32 at 160² ran 1.12× and 24 → 24 at 320² 1.31× slower here,
-//! `paper`'s three at 0.99–1.01.
+//! kernel's time, its 32 → 64 at 80² 0.93–0.96 (which [`super::strided`] now runs, in 0.88–0.90
+//! of the time here: it takes such layers from this kernel where their maps are large enough).
+//! On rows of whole tiles the direct kernel was as fast or faster: `default`'s 24 → 32 at 160²
+//! ran 1.12× and 24 → 24 at 320² 1.31× slower here, `paper`'s three at 0.99–1.01.
 //!
 //! AVX2 + FMA only; elsewhere the direct kernel runs these layers.
 

@@ -12,10 +12,10 @@
 //! (stride 1 read in place; stride 2 with short output rows first sampled into such planes).
 //!
 //! Three kernels take over where they are faster (with AVX2; [`kernel`] picks): [`winograd`]
-//! runs the 3×3 stride-1 layers; [`channels`], whose vectors run over output channels, the 3×3
-//! stride-2 layers whose output rows are not whole register tiles; and [`strided`], Winograd's
-//! minimal filtering split by even and odd samples, the other 3×3 stride-2 layers with channels
-//! enough.
+//! runs the 3×3 stride-1 layers; [`strided`], Winograd's minimal filtering split by even and
+//! odd samples, the 3×3 stride-2 layers with channels enough, except those of small maps whose
+//! output rows are not whole register tiles, which [`channels`] runs (its vectors run over
+//! output channels), as it runs the other such stride-2 layers.
 //!
 //! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
 //! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
@@ -668,11 +668,14 @@ enum Kernel {
 /// The kernel that runs a call of `shape` on `n` images of h × w: each where it was measured
 /// faster than those after it (see their modules).
 fn kernel(shape: &ConvShape, n: usize, h: usize, w: usize) -> Kernel {
+    let strided = strided::covers(shape);
     if winograd::covers(shape) {
         Kernel::Winograd
+    } else if strided && strided::tiles(shape, h, w) >= strided::OVER_CHANNELS_TILES {
+        Kernel::Strided
     } else if channels::covers(shape) && channels::runs(shape, n, h, w) {
         Kernel::Channels
-    } else if strided::covers(shape) {
+    } else if strided {
         Kernel::Strided
     } else if sampled_hw(shape, h, w).is_some() {
         Kernel::Sampled
@@ -1886,12 +1889,14 @@ mod tests {
         assert_eq!(wide.pass, 40);
         // 256 output channels: pieces of 16 tiles, not of the 8 that PRODUCT_BYTES allows.
         assert_eq!(plan(128, 256, 128, 128).columns, 16);
-        // A small map: rows of tiles end to end, in one pass.
-        let small = plan(64, 64, 40, 40);
-        assert_eq!((small.columns, small.pieces, small.pass), (10, 1, 64));
-        assert!(small.rows > 1);
+        // A small map (`default`'s 32 → 64 at 80²): two rows of tiles end to end, in one pass.
+        let small = plan(32, 64, 80, 80);
+        assert_eq!(
+            (small.rows, small.columns, small.pieces, small.pass),
+            (2, 20, 1, 32)
+        );
         // `default`'s 24 → 32 at 160² stays on the direct kernel, `paper`'s layers do not,
-        // and rows that are not whole tiles go to the channel kernel first.
+        // and rows that are not whole tiles go to the channel kernel where they are few.
         let shape = |cin, cout| ConvShape {
             cin,
             cout,
@@ -1904,6 +1909,7 @@ mod tests {
             assert_eq!(kernel(&shape(160, 32), 1, 1024, 1024), Kernel::Strided);
             assert_eq!(kernel(&shape(64, 128), 1, 256, 256), Kernel::Strided);
             assert_eq!(kernel(&shape(64, 96), 1, 40, 40), Kernel::Channels);
+            assert_eq!(kernel(&shape(32, 64), 1, 80, 80), Kernel::Strided);
         }
     }
 

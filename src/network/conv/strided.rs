@@ -63,6 +63,19 @@ pub(super) fn covers(shape: &ConvShape) -> bool {
         && super::winograd::avx2()
 }
 
+/// Tiles an image's output needs to run here rather than on [`super::channels`], where both
+/// cover a call: between the two such layers of `default` that were measured, with one thread
+/// and with two. Its 32 → 64 at 80² (400 tiles) took 0.88–0.90 of the channel kernel's time,
+/// its 64 → 96 at 40² (100 tiles) 1.03–1.05.
+pub(super) const OVER_CHANNELS_TILES: usize = 256;
+
+/// Output tiles of one image of h × w.
+pub(super) fn tiles(shape: &ConvShape, h: usize, w: usize) -> usize {
+    shape
+        .out_hw(h, w)
+        .map_or(0, |(ho, wo)| ho.div_ceil(2) * wo.div_ceil(2))
+}
+
 /// `G g` of one 3-tap filter.
 fn gt(g: [f32; 3]) -> [f32; 5] {
     [g[0], g[0] + g[2], g[2], g[1], g[1]]
@@ -96,16 +109,38 @@ impl StridedWeights {
     }
 }
 
+/// One task's buffers, reused from task to task on a worker.
+struct Buffers {
+    /// The transformed input of a pass over input channels.
+    v: Vec<f32>,
+    /// The products.
+    m: Vec<f32>,
+    /// One input channel's laid-out rows.
+    lay: Vec<f32>,
+    /// One input row with its padding (see [`lay_out`]).
+    row: Vec<f32>,
+}
+
 thread_local! {
-    /// One task's transformed input and products, and one input channel's laid-out rows,
-    /// reused from task to task on a worker.
-    static BUFFERS: RefCell<(Vec<f32>, Vec<f32>, Vec<f32>)> =
-        const { RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+    static BUFFERS: RefCell<Buffers> = const {
+        RefCell::new(Buffers {
+            v: Vec::new(),
+            m: Vec::new(),
+            lay: Vec::new(),
+            row: Vec::new(),
+        })
+    };
 }
 
 /// Bytes of one task's products (25 × cout × its columns) up to which it takes whole rows of
 /// tiles (more than one where [`rows_per_task`] says so); past it, a row goes in pieces.
 const PRODUCT_BYTES: usize = 256 * 1024;
+
+/// Bytes of one task's products up to which it takes more than one row of tiles, where
+/// [`rows_per_task`] says so: L2. `default`'s 32 → 64 at 80² (20 tiles a row, 24 columns with
+/// the last vector's padding) ran 0.86× the time with two rows a task (40 columns, 307 KiB) as
+/// with the one that PRODUCT_BYTES allowed.
+const ROWS_BYTES: usize = 512 * 1024;
 
 /// Input channels ahead of the one being laid out whose rows are asked for (see [`prefetch`]).
 const PREFETCH: usize = 2;
@@ -141,7 +176,7 @@ pub(super) fn tasks(
     // one vector of products instead of two).
     let most = (PRODUCT_BYTES / bytes(coutp) / LANES * LANES).max(2 * LANES);
     let (rows, columns, pieces) = if whole_vectors(tw) <= most {
-        let rows = rows_per_task(images, th, tw, bytes(coutp), PRODUCT_BYTES, threads);
+        let rows = rows_per_task(images, th, tw, bytes(coutp), ROWS_BYTES, threads);
         (rows, tw, 1)
     } else {
         let columns = whole_vectors(tw.div_ceil(tw.div_ceil(most)));
@@ -190,7 +225,7 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
         let columns = whole_vectors(mine * width);
         let image = &x[img * cin * h * w..][..cin * h * w];
         BUFFERS.with(|b| {
-            let (v, m, lay) = &mut *b.borrow_mut();
+            let Buffers { v, m, lay, row } = &mut *b.borrow_mut();
             // The points' blocks of V and of M, each an odd number of cache lines long (a
             // multiple of 4 KiB apart, the output transform's 25 loads of a tile shared one L1
             // set: 64 → 128 at 256² ran 1.2× faster apart).
@@ -213,7 +248,7 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                             cp,
                         );
                     }
-                    lay_out(plane(ci), h, w, 4 * ty0, tx0, cp, lay);
+                    lay_out(plane(ci), (h, w), 4 * ty0, tx0, cp, lay, row);
                     // In order: each row overwrites the padding of the one before.
                     for r in 0..mine {
                         // SAFETY: lay holds rows 4r .. 4r + 4 of 4 phases of cp columns, cp
@@ -278,61 +313,81 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
 }
 
 /// Padded rows `row0 .. row0 + rows` of one input channel `src` (h × w) into `lay` (`rows`
-/// rows of 4 phases of `cp` columns): column j of phase q holds padded column 4·(tx0 + j) + q,
-/// input column 4·(tx0 + j) + q − 1, zero outside the input.
-fn lay_out(src: &[f32], h: usize, w: usize, row0: usize, tx0: usize, cp: usize, lay: &mut [f32]) {
+/// rows of 4 phases of `cp` columns, cp − 1 a multiple of 8): column j of phase q holds padded
+/// column 4·(tx0 + j) + q, input column 4·(tx0 + j) + q − 1, zero outside the input, for j <
+/// cp − 1, and of the last column only phase 0 (the fifth column of the tile before it; the
+/// other phases' are left as they were). Each row is first copied into `padded` with its zeros
+/// around it, so that every eight tiles' columns are one 4 × 8 transpose: `default`'s 64 → 96
+/// at 40², whose 17 columns a phase had all gone one by one past the row's ends, laid out in a
+/// third of the time.
+fn lay_out(
+    src: &[f32],
+    (h, w): (usize, usize),
+    row0: usize,
+    tx0: usize,
+    cp: usize,
+    lay: &mut [f32],
+    padded: &mut Vec<f32>,
+) {
+    let tp = cp - 1;
+    debug_assert_eq!(tp % LANES, 0);
+    // Padded columns c0 .. c0 + 4·tp + 1; input column ix lands at ix + 1 − c0.
+    let len = 4 * tp + 1;
+    padded.resize(len, 0.0);
+    let c0 = 4 * tx0;
+    let first = c0.saturating_sub(1); // first input column in reach
+    let last = (c0 + len - 1).min(w); // one past the last
+    let at = first + 1 - c0; // where input column `first` lands
+    let inside = last.saturating_sub(first);
     for (r, out) in lay.chunks_exact_mut(4 * cp).enumerate() {
         let Some(iy) = (row0 + r).checked_sub(1).filter(|&iy| iy < h) else {
             out.fill(0.0);
             continue;
         };
-        let row = &src[iy * w..][..w];
-        // Padded columns c0 .. c0 + 4·cp, of which input columns c0 − 1 .. lie inside.
-        let c0 = 4 * tx0;
-        let (p0, p1, p2, p3) = {
-            let (a, rest) = out.split_at_mut(cp);
-            let (b, rest) = rest.split_at_mut(cp);
-            let (c, d) = rest.split_at_mut(cp);
-            (a, b, c, d)
-        };
-        // Eight tiles' columns at a time (32 inputs, a 4 × 8 transpose) where they all lie
-        // inside the input, the rest one by one.
-        let mut j = 0;
+        padded[..at].fill(0.0);
+        if inside > 0 {
+            padded[at..at + inside].copy_from_slice(&src[iy * w + first..][..inside]);
+        }
+        padded[at + inside..].fill(0.0);
+        let (p0, rest) = out.split_at_mut(cp);
+        let (p1, rest) = rest.split_at_mut(cp);
+        let (p2, p3) = rest.split_at_mut(cp);
+        p0[tp] = padded[4 * tp];
         #[cfg(target_arch = "x86_64")]
-        while j + LANES < cp {
-            let first = c0 + 4 * j; // padded column of phase 0, input column first − 1
-            if first >= 1 && first - 1 + 4 * LANES <= w {
-                // SAFETY: input columns first − 1 .. first + 31 lie in the row; phases q
-                // hold columns j .. j + 8 < cp.
-                unsafe {
-                    deinterleave4(
-                        row.as_ptr().add(first - 1),
-                        [
-                            p0.as_mut_ptr().add(j),
-                            p1.as_mut_ptr().add(j),
-                            p2.as_mut_ptr().add(j),
-                            p3.as_mut_ptr().add(j),
-                        ],
-                    )
-                };
-            } else {
-                for k in j..j + LANES {
-                    one(
-                        row,
-                        c0 + 4 * k,
-                        [&mut p0[k], &mut p1[k], &mut p2[k], &mut p3[k]],
-                    );
-                }
+        if super::winograd::avx2() {
+            // SAFETY: padded holds 4·tp floats and more, each phase tp, a multiple of 8.
+            unsafe { deinterleave_row(padded.as_ptr(), [p0, p1, p2, p3], tp) };
+            continue;
+        }
+        for k in 0..tp {
+            for (q, p) in [&mut *p0, &mut *p1, &mut *p2, &mut *p3]
+                .into_iter()
+                .enumerate()
+            {
+                p[k] = padded[4 * k + q];
             }
-            j += LANES;
         }
-        for k in j..cp {
-            one(
-                row,
-                c0 + 4 * k,
-                [&mut p0[k], &mut p1[k], &mut p2[k], &mut p3[k]],
-            );
-        }
+    }
+}
+
+/// `out[q][k] = src[4k + q]` for k < tp, q < 4, eight tiles' columns at a time.
+///
+/// # Safety
+/// `src` holds 4·tp floats, each `out[q]` tp; tp is a multiple of 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn deinterleave_row(src: *const f32, out: [&mut [f32]; 4], tp: usize) {
+    let [p0, p1, p2, p3] = out;
+    for j in (0..tp).step_by(LANES) {
+        deinterleave4(
+            src.add(4 * j),
+            [
+                p0.as_mut_ptr().add(j),
+                p1.as_mut_ptr().add(j),
+                p2.as_mut_ptr().add(j),
+                p3.as_mut_ptr().add(j),
+            ],
+        );
     }
 }
 
@@ -358,19 +413,6 @@ fn prefetch(src: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>, tx0: 
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (src, h, w, rows, tx0, cp);
-}
-
-/// The four phases of one tile column: padded columns pc .. pc + 4 of `row` (input columns
-/// pc − 1 .., zero outside).
-#[inline]
-fn one(row: &[f32], pc: usize, out: [&mut f32; 4]) {
-    for (q, o) in out.into_iter().enumerate() {
-        *o = (pc + q)
-            .checked_sub(1)
-            .and_then(|ix| row.get(ix))
-            .copied()
-            .unwrap_or(0.0);
-    }
 }
 
 /// `out[q][k] = src[4k + q]` for k < 8, q < 4.
