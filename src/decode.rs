@@ -115,29 +115,49 @@ fn polygon_area(p: &[[f32; 2]]) -> f32 {
         * 0.5
 }
 
-/// Clip convex polygon `subject` by convex counter-clockwise polygon `clip` (Sutherland–Hodgman).
-fn clip_convex(subject: &[[f32; 2]], clip: &[[f32; 2]; 4]) -> Vec<[f32; 2]> {
-    let mut out: Vec<[f32; 2]> = subject.to_vec();
+/// Vertices a clipped polygon can have: each of the 4 clips at most doubles the subject's 4
+/// (a convex one gains one at most, but rounding can bend it).
+const MAX_VERTICES: usize = 64;
+
+/// The area of convex polygon `subject` clipped by convex counter-clockwise polygon `clip`
+/// (Sutherland–Hodgman), in two buffers on the stack that take turns.
+fn clipped_area(subject: &[[f32; 2]; 4], clip: &[[f32; 2]; 4]) -> f32 {
+    let mut bufs = [[[0f32; 2]; MAX_VERTICES]; 2];
+    bufs[0][..4].copy_from_slice(subject);
+    let (mut n, mut current) = (4, 0);
     for i in 0..4 {
+        if n == 0 {
+            break;
+        }
         let (a, b) = (clip[i], clip[(i + 1) % 4]);
         let side = |p: [f32; 2]| (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]);
-        let input = std::mem::take(&mut out);
-        let Some(&last) = input.last() else { break };
-        let mut prev = last;
-        for &cur in &input {
+        let [first, second] = &mut bufs;
+        let (input, out) = if current == 0 {
+            (&*first, second)
+        } else {
+            (&*second, first)
+        };
+        let mut m = 0;
+        let mut push = |p: [f32; 2]| {
+            out[m] = p;
+            m += 1;
+        };
+        let mut prev = input[n - 1];
+        for &cur in &input[..n] {
             let (sp, sc) = (side(prev), side(cur));
             if sc >= 0.0 {
                 if sp < 0.0 {
-                    out.push(intersect(prev, cur, sp, sc));
+                    push(intersect(prev, cur, sp, sc));
                 }
-                out.push(cur);
+                push(cur);
             } else if sp >= 0.0 {
-                out.push(intersect(prev, cur, sp, sc));
+                push(intersect(prev, cur, sp, sc));
             }
             prev = cur;
         }
+        (n, current) = (m, 1 - current);
     }
-    out
+    polygon_area(&bufs[current][..n])
 }
 
 fn intersect(p: [f32; 2], q: [f32; 2], sp: f32, sq: f32) -> [f32; 2] {
@@ -145,28 +165,58 @@ fn intersect(p: [f32; 2], q: [f32; 2], sp: f32, sq: f32) -> [f32; 2] {
     [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])]
 }
 
-/// Intersection over union of two rotated BEV boxes.
-pub fn rotated_iou(a: &Anchor, b: &Anchor) -> f32 {
-    let reach = |x: &Anchor| 0.5 * x.length.hypot(x.width);
-    let d = (a.center[0] - b.center[0]).hypot(a.center[1] - b.center[1]);
-    if d >= reach(a) + reach(b) {
-        return 0.0;
+/// What the IoU needs of an anchor's box, worked out once.
+#[derive(Clone, Copy)]
+struct Footprint {
+    center: [f32; 2],
+    corners: [[f32; 2]; 4],
+    /// Half the diagonal: no box farther than the two reaches overlaps it.
+    reach: f32,
+    area: f32,
+}
+
+impl Footprint {
+    fn of(a: &Anchor) -> Self {
+        Self {
+            center: a.center,
+            corners: a.corners(),
+            reach: 0.5 * a.length.hypot(a.width),
+            area: a.length * a.width,
+        }
     }
-    let inter = polygon_area(&clip_convex(&a.corners(), &b.corners()));
-    let union = a.length * a.width + b.length * b.width - inter;
-    if union <= 0.0 {
-        0.0
-    } else {
-        inter / union
+
+    fn iou(&self, other: &Footprint) -> f32 {
+        let (a, b) = (self, other);
+        let d = (a.center[0] - b.center[0]).hypot(a.center[1] - b.center[1]);
+        if d >= a.reach + b.reach {
+            return 0.0;
+        }
+        let inter = clipped_area(&a.corners, &b.corners);
+        let union = a.area + b.area - inter;
+        if union <= 0.0 {
+            0.0
+        } else {
+            inter / union
+        }
     }
 }
 
-/// Greedy class-agnostic NMS over anchors sorted best first: one prototype per object.
+/// Intersection over union of two rotated BEV boxes.
+pub fn rotated_iou(a: &Anchor, b: &Anchor) -> f32 {
+    Footprint::of(a).iou(&Footprint::of(b))
+}
+
+/// Greedy class-agnostic NMS over anchors sorted best first: one prototype per object. Each
+/// box's corners are worked out once and the clipping allocates nothing: `paper`'s 1,000
+/// candidates of random weights took 71–83 ms before.
 pub fn nms(anchors: Vec<Anchor>, iou_threshold: f32) -> Vec<Anchor> {
     let mut kept: Vec<Anchor> = Vec::new();
+    let mut footprints: Vec<Footprint> = Vec::new();
     for a in anchors {
-        if kept.iter().all(|k| rotated_iou(k, &a) <= iou_threshold) {
+        let f = Footprint::of(&a);
+        if footprints.iter().all(|k| k.iou(&f) <= iou_threshold) {
             kept.push(a);
+            footprints.push(f);
         }
     }
     kept
@@ -522,6 +572,59 @@ mod tests {
         assert!((rotated_iou(&a, &c) - inter / (8.0 - inter)).abs() < 1e-4);
         let far = anchor([10.0, 0.0], 2.0, 2.0, 0.0, 1.0);
         assert_eq!(rotated_iou(&a, &far), 0.0);
+    }
+
+    /// Against the overlap counted on a fine grid of sample points (each tested against both
+    /// boxes), for random pairs: overlapping, nested, apart, long and thin, at any yaw.
+    #[test]
+    fn rotated_iou_matches_a_count_of_the_overlap() {
+        let mut rng = crate::rng::SplitMix64::new(11);
+        let mut r = |lo: f64, hi: f64| rng.range(lo, hi) as f32;
+        let inside = |a: &Anchor, p: [f32; 2]| {
+            let (s, c) = a.yaw.sin_cos();
+            let (dx, dy) = (p[0] - a.center[0], p[1] - a.center[1]);
+            (dx * c + dy * s).abs() <= 0.5 * a.length && (dy * c - dx * s).abs() <= 0.5 * a.width
+        };
+        for case in 0..60 {
+            let a = anchor(
+                [r(-1.0, 1.0), r(-1.0, 1.0)],
+                r(0.5, 4.0),
+                r(0.2, 2.0),
+                r(-3.2, 3.2),
+                1.0,
+            );
+            let b = anchor(
+                [r(-1.0, 1.0), r(-1.0, 1.0)],
+                r(0.5, 4.0),
+                r(0.2, 2.0),
+                r(-3.2, 3.2),
+                1.0,
+            );
+            // Both boxes lie within 3.5 m of the origin; 700 × 700 samples over ±3.5 m.
+            let (n, half) = (700, 3.5f32);
+            let step = 2.0 * half / n as f32;
+            let mut both = 0usize;
+            for i in 0..n {
+                for j in 0..n {
+                    let p = [
+                        -half + (i as f32 + 0.5) * step,
+                        -half + (j as f32 + 0.5) * step,
+                    ];
+                    both += usize::from(inside(&a, p) && inside(&b, p));
+                }
+            }
+            let inter = both as f32 * step * step;
+            let want = inter / (a.length * a.width + b.length * b.width - inter);
+            let got = rotated_iou(&a, &b);
+            assert!(
+                (got - want).abs() < 0.01,
+                "case {case}: {got} against {want}"
+            );
+            assert!(
+                (rotated_iou(&b, &a) - got).abs() < 1e-5,
+                "case {case}: not symmetric"
+            );
+        }
     }
 
     #[test]
