@@ -107,7 +107,14 @@ impl Model {
             )));
         }
         let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
-        Ok(self.network.run(input, dims, ws)?)
+        Ok(self.network.run(input, dims, c.grid_h() * c.grid_w(), ws)?)
+    }
+
+    /// [`Self::forward_into`] of a stream's [`Bev`], as it lays its planes out.
+    fn forward_bev(&self, bev: &bev::Bev, ws: &mut Workspace) -> Result<()> {
+        let c = &self.config;
+        let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
+        Ok(self.network.run(bev.input(), dims, bev.plane(), ws)?)
     }
 }
 
@@ -311,9 +318,10 @@ impl Session {
         Ok(())
     }
 
-    /// The BEV input of the last `segment` (T·Z × H × W; empty before the first).
-    pub fn input(&self) -> &[f32] {
-        self.bev.input()
+    /// The BEV input of the last `segment` (T·Z × H × W; empty before the first), a copy with
+    /// its planes closed up.
+    pub fn input(&self) -> Vec<f32> {
+        self.bev.compact()
     }
 
     /// Threads `segment` runs on.
@@ -376,7 +384,7 @@ impl Session {
         let t_vox = Instant::now();
 
         // 2. Network.
-        model.forward_into(self.bev.input(), &mut self.ws)?;
+        model.forward_bev(&self.bev, &mut self.ws)?;
         let raw = &self.ws;
         let t_net = Instant::now();
 

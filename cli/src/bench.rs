@@ -185,7 +185,7 @@ fn bench_model(model: Arc<Model>, args: &Args, iterations: usize) -> osis::Resul
         .then(|| parallel_sessions(&model, &drive, args, iterations))
         .transpose()?;
     if let Some(dir) = &args.dump {
-        dump(dir, &model, session.input())?;
+        dump(dir, &model, &session.input())?;
     }
     let m = |f: fn(&Timings) -> f64| median(all.iter().map(f).collect());
     Ok(Row {

@@ -161,6 +161,33 @@ impl ConvBn {
         Ok(out_dims)
     }
 
+    /// [`Self::run`] (its own ReLU, no residual) of an input whose channel planes lie `plane`
+    /// floats apart (see [`super::conv::FusedConv::run_into_planes`]).
+    pub fn run_planes(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        plane: usize,
+        out: &mut Vec<f32>,
+    ) -> Result<Dims> {
+        if let Some(f) = &self.fused {
+            return f.run_into_planes(x, dims, plane, None, self.relu, out);
+        }
+        let (n, c, h, w) = dims;
+        if plane < h * w || x.len() != n * c * plane {
+            candle_core::bail!(
+                "input of {} values is not {n}×{c} planes of {plane} ({h}×{w})",
+                x.len()
+            );
+        }
+        let planes: Vec<f32> = x
+            .chunks_exact(plane)
+            .flat_map(|p| &p[..h * w])
+            .copied()
+            .collect();
+        self.run(&planes, dims, None, None, out)
+    }
+
     /// `self(x) + residual` (no ReLU, whatever the layer's own setting).
     pub fn forward_add(&self, x: &Tensor, residual: &Tensor, train: bool) -> Result<Tensor> {
         self.apply(x, train, Some(residual), false)

@@ -84,11 +84,17 @@ impl Network {
         self.heads(&features, train)
     }
 
-    /// Inference on a borrowed CPU buffer of shape `dims` = (N, T·Z, H, W), read in place, into
-    /// `ws` (outputs in `ws.detection`, `ws.point`, `ws.thing`, `ws.stuff`, `ws.unknown`). A
+    /// Inference on a borrowed CPU buffer of shape `dims` = (N, T·Z, H, W), read in place (its
+    /// channel planes `plane` ≥ H·W floats apart), into `ws` (outputs in `ws.detection`, `ws.point`, `ws.thing`, `ws.stuff`, `ws.unknown`). A
     /// workspace reused for inputs of one size allocates nothing after the first call.
-    pub fn run(&self, input: &[f32], dims: conv::Dims, ws: &mut Workspace) -> Result<()> {
-        let fd = self.backbone.run(input, dims, ws)?;
+    pub fn run(
+        &self,
+        input: &[f32],
+        dims: conv::Dims,
+        plane: usize,
+        ws: &mut Workspace,
+    ) -> Result<()> {
+        let fd = self.backbone.run(input, dims, plane, ws)?;
         let features = std::mem::take(&mut ws.fpn[0]);
         let heads = self
             .det_head
@@ -143,7 +149,8 @@ mod tests {
             let input = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let want = net.forward_t(&x, false).unwrap();
             let mut ws = Workspace::default();
-            net.run(&input, dims, &mut ws).unwrap();
+            let hw = dims.2 * dims.3;
+            net.run(&input, dims, hw, &mut ws).unwrap();
             let check = |ws: &Workspace| {
                 for (got, want) in [
                     (&ws.detection, &want.detection),
@@ -175,7 +182,15 @@ mod tests {
                 v
             };
             let before = buffers(&ws);
-            net.run(&input, dims, &mut ws).unwrap();
+            net.run(&input, dims, hw, &mut ws).unwrap();
+            check(&ws);
+            // The same input with its planes spaced apart, as a stream's BEV lays them out.
+            let pad = crate::bev::PLANE_PAD;
+            let spaced: Vec<f32> = input
+                .chunks_exact(hw)
+                .flat_map(|p| p.iter().copied().chain(std::iter::repeat_n(f32::NAN, pad)))
+                .collect();
+            net.run(&spaced, dims, hw + pad, &mut ws).unwrap();
             check(&ws);
             if fold {
                 assert_eq!(buffers(&ws), before, "a buffer was reallocated");

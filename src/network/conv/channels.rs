@@ -232,7 +232,9 @@ pub(super) fn forward(
         w,
         residual,
         relu,
+        plane,
     } = call;
+    debug_assert_eq!(plane, h * w, "planes closed up by the caller");
     let (cin, cout, s, p) = (shape.cin, shape.cout, shape.stride, shape.pad);
     let (ho, wo) = shape.out_hw(h, w).expect("checked by the caller");
     let band = band_rows(shape, n, h, w).expect("checked by the caller");

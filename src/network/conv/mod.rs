@@ -217,6 +217,8 @@ thread_local! {
     static BAND: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     /// The padded, phase-split input of a Winograd call on the calling thread, reused.
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// A spaced-apart input closed up for a kernel that reads planes of h·w (see [`run`]).
+    static SPACED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Geometry of the prepared input of one image: `[ci][phase][row][col]`.
@@ -583,18 +585,29 @@ struct Call<'a> {
     n: usize,
     h: usize,
     w: usize,
+    /// Floats from one input channel's plane to the next (h·w, or more where the caller
+    /// spaces its planes apart): see [`FusedConv::run_into_planes`].
+    plane: usize,
     residual: Option<&'a [f32]>,
     relu: bool,
 }
 
-/// `out = relu?(conv(x) + bias + residual?)` for a batch of `n` images (cin, h, w), NCHW.
+impl<'a> Call<'a> {
+    /// Input channel `ci` of image `img` (h·w floats).
+    fn channel(&self, cin: usize, img: usize, ci: usize) -> &'a [f32] {
+        &self.x[(img * cin + ci) * self.plane..][..self.h * self.w]
+    }
+}
+
+/// `out = relu?(conv(x) + bias + residual?)` for a batch of `n` images (cin, h, w), NCHW, whose
+/// channel planes lie `plane` floats apart (h·w when they follow one another).
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     packed: &PackedConv,
     x: &[f32],
     n: usize,
-    h: usize,
-    w: usize,
+    (h, w): (usize, usize),
+    plane: usize,
     residual: Option<&[f32]>,
     relu: bool,
     out: &mut [f32],
@@ -604,6 +617,7 @@ pub fn forward(
         n,
         h,
         w,
+        plane,
         residual,
         relu,
     };
@@ -636,15 +650,19 @@ fn check(packed: &PackedConv, call: Call) -> Result<usize> {
         n,
         h,
         w,
+        plane,
         residual,
         ..
     } = call;
     let shape = packed.shape;
     let (ho, wo) = shape.out_hw(h, w)?;
     let (cin, cout) = (shape.cin, shape.cout);
-    if x.len() != n * cin * h * w {
+    if plane < h * w {
+        bail!("conv input planes of {plane} floats cannot hold {h}×{w}");
+    }
+    if x.len() != n * cin * plane {
         bail!(
-            "conv input has {} values, expected {n}×{cin}×{h}×{w}",
+            "conv input has {} values, expected {n}×{cin} planes of {plane} ({h}×{w})",
             x.len()
         );
     }
@@ -691,7 +709,31 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
         f(&mut buf);
         SCRATCH.with(|s| *s.borrow_mut() = buf);
     };
-    match kernel(&packed.shape, call.n, call.h, call.w) {
+    let kernel = kernel(&packed.shape, call.n, call.h, call.w);
+    // Planes spaced apart are read as they lie by the strided kernel and the direct kernel's
+    // bands (which copy their rows anyway); for the others they are closed up first.
+    let spaced = call.plane != call.h * call.w;
+    let reads_spaced = match kernel {
+        Kernel::Strided => true,
+        Kernel::Direct => packed.shape.kernel != 1,
+        _ => false,
+    };
+    if spaced && !reads_spaced {
+        let (cin, hw) = (packed.shape.cin, call.h * call.w);
+        let mut planes = SPACED.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        planes.clear();
+        planes.extend((0..call.n * cin).flat_map(|c| call.channel(cin, c / cin, c % cin)));
+        debug_assert_eq!(planes.len(), call.n * cin * hw);
+        let compact = Call {
+            x: &planes,
+            plane: hw,
+            ..call
+        };
+        run(packed, compact, out);
+        SPACED.with(|s| *s.borrow_mut() = planes);
+        return;
+    }
+    match kernel {
         Kernel::Winograd => {
             let wino = packed
                 .winograd
@@ -769,6 +811,7 @@ fn sampled_1x1(packed: &PackedConv, call: Call, dst: SyncPtr, buf: &mut Vec<f32>
         x: buf,
         h: 1,
         w: pixels,
+        plane: pixels,
         ..call
     };
     direct(packed, shape, call, dst);
@@ -820,6 +863,7 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
         w,
         residual,
         relu,
+        ..
     } = call;
     let (cin, cout) = (shape.cin, shape.cout);
     // A 1×1 stride-1 layer read in place is one long row per image, so no vector is wasted on
@@ -974,10 +1018,9 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
             // Planes start on cache lines.
             let off = (64 - buf.as_ptr() as usize % 64) % 64 / std::mem::size_of::<f32>();
             let buf = &mut buf[off..off + prep_b.image];
-            let image = &x[img * cin * h * w..][..cin * h * w];
             for c0 in (0..cin).step_by(pass_len) {
                 let pass = c0..(c0 + pass_len).min(cin);
-                let channels = image[pass.start * h * w..pass.end * h * w].chunks(h * w);
+                let channels = pass.clone().map(|ci| call.channel(cin, img, ci));
                 for (d, src) in buf.chunks_mut(phases * plane_b).zip(channels) {
                     prepare_rows(&shape, src, h, w, prep_b, rows.clone(), d);
                 }
@@ -1251,6 +1294,7 @@ impl CustomOp2 for ConvOp {
             n,
             h,
             w,
+            plane: h * w,
             residual: None,
             relu: false,
         };
@@ -1428,6 +1472,21 @@ impl FusedConv {
         relu: bool,
         out: &mut Vec<f32>,
     ) -> Result<Dims> {
+        self.run_into_planes(x, dims, dims.2 * dims.3, residual, relu, out)
+    }
+
+    /// [`Self::run_into`] of an input whose channel planes lie `plane` (≥ h·w) floats apart:
+    /// `x` holds n·cin of them. The BEV input is laid out so, because planes a multiple of 4 KiB
+    /// apart slow down the voxelization's adds (see [`crate::bev::PLANE_PAD`]).
+    pub fn run_into_planes(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        plane: usize,
+        residual: Option<&[f32]>,
+        relu: bool,
+        out: &mut Vec<f32>,
+    ) -> Result<Dims> {
         let (n, c, h, w) = dims;
         let shape = self.packed.shape;
         note_call(shape, dims);
@@ -1443,7 +1502,7 @@ impl FusedConv {
             out.clear();
             out.resize(len, 0.0);
         }
-        forward(&self.packed, x, n, h, w, residual, relu, out)?;
+        forward(&self.packed, x, n, (h, w), plane, residual, relu, out)?;
         Ok((n, shape.cout, ho, wo))
     }
 
@@ -1509,6 +1568,7 @@ impl Fused<'_> {
             n,
             h,
             w,
+            plane: h * w,
             residual: r,
             relu: self.relu,
         };
@@ -1744,6 +1804,7 @@ mod tests {
             n,
             h,
             w,
+            plane: h * w,
             residual: Some(&r),
             relu: true,
         };
@@ -1910,6 +1971,64 @@ mod tests {
             assert_eq!(kernel(&shape(64, 128), 1, 256, 256), Kernel::Strided);
             assert_eq!(kernel(&shape(64, 96), 1, 40, 40), Kernel::Channels);
             assert_eq!(kernel(&shape(32, 64), 1, 80, 80), Kernel::Strided);
+        }
+    }
+
+    /// Input planes spaced apart (NaN between them) give the same bits as planes back to back,
+    /// on every kernel: those that read them in place and those that get them closed up.
+    #[test]
+    fn spaced_input_planes_give_the_same_outputs() {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        // (cin, cout, kernel, stride, n, h, w, the kernel that runs it with AVX2)
+        for (cin, cout, k, s, n, h, w, want) in [
+            (24, 24, 3, 2, 1, 64, 64, Kernel::Direct),
+            (32, 64, 3, 2, 1, 80, 80, Kernel::Strided),
+            (64, 96, 3, 2, 2, 40, 40, Kernel::Channels),
+            (32, 32, 3, 1, 1, 24, 24, Kernel::Winograd),
+            (64, 96, 1, 2, 1, 40, 40, Kernel::Sampled),
+            (32, 48, 1, 1, 1, 16, 16, Kernel::Direct),
+        ] {
+            let shape = ConvShape {
+                cin,
+                cout,
+                kernel: k,
+                stride: s,
+                pad: k / 2,
+            };
+            if winograd::avx2() {
+                assert_eq!(kernel(&shape, n, h, w), want, "{shape:?} at {h}×{w}");
+            }
+            let mut rand = |len: usize| -> Vec<f32> {
+                (0..len).map(|_| rng.range(-1.0, 1.0) as f32).collect()
+            };
+            let (weight, bias) = (rand(cout * cin * k * k), rand(cout));
+            let x = rand(n * cin * h * w);
+            let packed = PackedConv::new(shape, &weight, Some(&bias));
+            let conv = FusedConv {
+                packed: Arc::new(packed),
+            };
+            let dims = (n, cin, h, w);
+            let (mut compact, mut spaced) = (Vec::new(), Vec::new());
+            conv.run_into(&x, dims, None, true, &mut compact).unwrap();
+            let pad = 16 + 3 * (k + s);
+            let planes: Vec<f32> = x
+                .chunks_exact(h * w)
+                .flat_map(|p| p.iter().copied().chain(std::iter::repeat_n(f32::NAN, pad)))
+                .collect();
+            conv.run_into_planes(&planes, dims, h * w + pad, None, true, &mut spaced)
+                .unwrap();
+            let differ = compact
+                .iter()
+                .zip(&spaced)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(differ, 0, "{shape:?} at {h}×{w}");
+            assert!(conv
+                .run_into_planes(&planes[1..], dims, h * w + pad, None, true, &mut spaced)
+                .is_err());
+            assert!(conv
+                .run_into_planes(&x, dims, h * w - 1, None, true, &mut spaced)
+                .is_err());
         }
     }
 

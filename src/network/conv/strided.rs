@@ -194,12 +194,12 @@ pub(super) fn tasks(
 /// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
 pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call, dst: SyncPtr) {
     let Call {
-        x,
         n,
         h,
         w,
         residual,
         relu,
+        ..
     } = call;
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
@@ -223,7 +223,6 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
         let mine = plan.rows.min(th - ty0);
         let width = plan.columns.min(tw - tx0);
         let columns = whole_vectors(mine * width);
-        let image = &x[img * cin * h * w..][..cin * h * w];
         BUFFERS.with(|b| {
             let Buffers { v, m, lay, row } = &mut *b.borrow_mut();
             // The points' blocks of V and of M, each an odd number of cache lines long (a
@@ -237,7 +236,7 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                 let pass = c0..(c0 + plan.pass).min(cin);
                 let xi_stride = plane_len(pass.len() * stride);
                 for ci in pass.clone() {
-                    let plane = |c: usize| &image[c * h * w..][..h * w];
+                    let plane = |c: usize| call.channel(cin, img, c);
                     if ci + PREFETCH < cin {
                         prefetch(
                             plane(ci + PREFETCH),

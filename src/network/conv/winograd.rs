@@ -160,7 +160,9 @@ pub(super) fn forward(
         w,
         residual,
         relu,
+        plane,
     } = call;
+    debug_assert_eq!(plane, h * w, "planes closed up by the caller");
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
