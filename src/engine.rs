@@ -18,6 +18,7 @@ use crate::decode::{self, Anchor, Prototype};
 use crate::error::{Error, Result};
 use crate::fragments;
 use crate::ground::{Floor, GroundGrid};
+use crate::lanes::{prefetch, PREFETCH_AHEAD};
 use crate::network::{Network, Workspace};
 use crate::result::{
     centroid_and_height, fit_box, Box3, Instance, Segmentation, Timings, CLASS_IGNORED,
@@ -550,7 +551,13 @@ impl Session {
             .zip(fr.unknown_xyz.par_chunks_mut(ROWS))
             .zip(fr.unknown.par_chunks(ROWS))
             .for_each(|((rows, places), unknown)| {
-                for ((dst, &i), place) in rows.chunks_exact_mut(3 + f).zip(unknown).zip(places) {
+                let rows = rows.chunks_exact_mut(3 + f).zip(places);
+                for (k, ((dst, place), &i)) in rows.zip(unknown).enumerate() {
+                    if let Some(&j) = unknown.get(k + PREFETCH_AHEAD) {
+                        let j = j as usize;
+                        prefetch(&emb[j * f..(j + 1) * f]);
+                        prefetch(&pts[j..j + 1]);
+                    }
                     let i = i as usize;
                     *place = pts[i];
                     let (xyz, phi) = dst.split_at_mut(3);
