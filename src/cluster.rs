@@ -745,10 +745,18 @@ impl Dbscan {
                 chunk.iter().map(move |&(cell, i)| {
                     if last != Some(cell) {
                         last = Some(cell);
-                        this.runs_around(cell, &mut runs);
+                        // A cell of the sorted ones has its runs already (half of a Sim4D
+                        // frame's 1,350 cells of border-only points do).
+                        let around = match this.sorted_cell(&cell) {
+                            Some(ci) => &this.runs[ci],
+                            None => {
+                                this.runs_around(cell, &mut runs);
+                                &runs
+                            }
+                        };
                         with_cores.clear();
                         with_cores.extend(
-                            runs.runs[..runs.len as usize]
+                            around.runs[..around.len as usize]
                                 .iter()
                                 .flat_map(|&(a, b)| a as usize..b as usize)
                                 .filter(|&c| this.cell_state[c].0 != NO_CORE),
@@ -802,6 +810,23 @@ impl Dbscan {
             NOISE
         } else {
             best
+        }
+    }
+
+    /// The index of cell `c` among the sorted cells, if it is one.
+    fn sorted_cell(&self, c: &[i64; 3]) -> Option<usize> {
+        match &self.cells {
+            Cells::Packed { keys, shifts } => {
+                let g = &self.grid;
+                let f: [i64; 3] = std::array::from_fn(|a| {
+                    c[a].saturating_sub(g.lo[a]).saturating_add(REACH as i64)
+                });
+                if (0..3).any(|a| f[a] < 0 || f[a] > g.top[a]) {
+                    return None;
+                }
+                keys.binary_search(&g.key(c, *shifts)).ok()
+            }
+            Cells::Wide(cells) => cells.binary_search(c).ok(),
         }
     }
 
