@@ -111,7 +111,7 @@ impl Model {
         Ok(self.network.run(input, dims, c.grid_h() * c.grid_w(), ws)?)
     }
 
-    /// [`Self::forward_into`] of a stream's [`Bev`], as it lays its planes out.
+    /// [`Self::forward_into`] of a stream's [`bev::Bev`], as it lays its planes out.
     fn forward_bev(&self, bev: &bev::Bev, ws: &mut Workspace) -> Result<()> {
         let c = &self.config;
         let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());

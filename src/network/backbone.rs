@@ -75,8 +75,9 @@ impl Backbone {
     }
 
     /// Inference on borrowed buffers: the fused 1/4-scale map of the (N, T·Z, H, W) input `x`
-    /// (its channel planes `plane` floats apart) into `ws.fpn[0]`; every intermediate map goes to a buffer of `ws` of its own, so that a
-    /// stream of same-size inputs reuses them all. Returns the fused map's dims.
+    /// (its channel planes `plane` floats apart) into `ws.fpn[0]`; every intermediate map goes
+    /// to a buffer of `ws` of its own, so that a stream of same-size inputs reuses them all.
+    /// Returns the fused map's dims.
     pub fn run(&self, x: &[f32], dims: Dims, plane: usize, ws: &mut Workspace) -> Result<Dims> {
         let mut input = std::mem::take(&mut ws.stem);
         let mut d = self.stem.run_planes(x, dims, plane, &mut input)?;

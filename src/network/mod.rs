@@ -85,8 +85,9 @@ impl Network {
     }
 
     /// Inference on a borrowed CPU buffer of shape `dims` = (N, T·Z, H, W), read in place (its
-    /// channel planes `plane` ≥ H·W floats apart), into `ws` (outputs in `ws.detection`, `ws.point`, `ws.thing`, `ws.stuff`, `ws.unknown`). A
-    /// workspace reused for inputs of one size allocates nothing after the first call.
+    /// channel planes `plane` ≥ H·W floats apart), into `ws` (outputs in `ws.detection`,
+    /// `ws.point`, `ws.thing`, `ws.stuff`, `ws.unknown`). A workspace reused for inputs of one
+    /// size allocates nothing after the first call.
     pub fn run(
         &self,
         input: &[f32],
