@@ -585,21 +585,12 @@ mod tests {
             let (dx, dy) = (p[0] - a.center[0], p[1] - a.center[1]);
             (dx * c + dy * s).abs() <= 0.5 * a.length && (dy * c - dx * s).abs() <= 0.5 * a.width
         };
+        let mut random_box = || {
+            let center = [r(-1.0, 1.0), r(-1.0, 1.0)];
+            anchor(center, r(0.5, 4.0), r(0.2, 2.0), r(-3.2, 3.2), 1.0)
+        };
         for case in 0..60 {
-            let a = anchor(
-                [r(-1.0, 1.0), r(-1.0, 1.0)],
-                r(0.5, 4.0),
-                r(0.2, 2.0),
-                r(-3.2, 3.2),
-                1.0,
-            );
-            let b = anchor(
-                [r(-1.0, 1.0), r(-1.0, 1.0)],
-                r(0.5, 4.0),
-                r(0.2, 2.0),
-                r(-3.2, 3.2),
-                1.0,
-            );
+            let (a, b) = (random_box(), random_box());
             // Both boxes lie within 3.5 m of the origin; 700 × 700 samples over ±3.5 m.
             let (n, half) = (700, 3.5f32);
             let step = 2.0 * half / n as f32;
