@@ -367,10 +367,9 @@ impl Bev {
     /// The input of the last fill with its planes closed up, as [`voxelize`] writes it.
     pub fn compact(&self) -> Vec<f32> {
         let [_, _, h, w] = self.grid;
-        (self.input.chunks_exact(self.plane()))
-            .flat_map(|p| &p[..h * w])
-            .copied()
-            .collect()
+        let mut out = Vec::new();
+        crate::network::conv::close_up_planes(&self.input, self.plane(), h * w, &mut out);
+        out
     }
 }
 

@@ -107,15 +107,19 @@ impl Model {
                 bev::input_len(c)
             )));
         }
-        let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
-        Ok(self.network.run(input, dims, c.grid_h() * c.grid_w(), ws)?)
+        self.run_planes(input, c.grid_h() * c.grid_w(), ws)
     }
 
     /// [`Self::forward_into`] of a stream's [`bev::Bev`], as it lays its planes out.
     fn forward_bev(&self, bev: &bev::Bev, ws: &mut Workspace) -> Result<()> {
+        self.run_planes(bev.input(), bev.plane(), ws)
+    }
+
+    /// The network on an input of this model's size whose planes lie `plane` floats apart.
+    fn run_planes(&self, input: &[f32], plane: usize, ws: &mut Workspace) -> Result<()> {
         let c = &self.config;
         let dims = (1, c.input_channels(), c.grid_h(), c.grid_w());
-        Ok(self.network.run(bev.input(), dims, bev.plane(), ws)?)
+        Ok(self.network.run(input, dims, plane, ws)?)
     }
 }
 

@@ -180,11 +180,8 @@ impl ConvBn {
                 x.len()
             );
         }
-        let planes: Vec<f32> = x
-            .chunks_exact(plane)
-            .flat_map(|p| &p[..h * w])
-            .copied()
-            .collect();
+        let mut planes = Vec::new();
+        super::conv::close_up_planes(x, plane, h * w, &mut planes);
         self.run(&planes, dims, None, None, out)
     }
 

@@ -719,11 +719,9 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
         _ => false,
     };
     if spaced && !reads_spaced {
-        let (cin, hw) = (packed.shape.cin, call.h * call.w);
+        let hw = call.h * call.w;
         let mut planes = SPACED.with(|s| std::mem::take(&mut *s.borrow_mut()));
-        planes.clear();
-        planes.extend((0..call.n * cin).flat_map(|c| call.channel(cin, c / cin, c % cin)));
-        debug_assert_eq!(planes.len(), call.n * cin * hw);
+        close_up_planes(call.x, call.plane, hw, &mut planes);
         let compact = Call {
             x: &planes,
             plane: hw,
@@ -756,6 +754,13 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
         Kernel::Sampled => scratch(&|buf| sampled_1x1(packed, call, out, buf)),
         Kernel::Direct => direct(packed, packed.shape, call, out),
     }
+}
+
+/// Planes of `hw` floats that lie `plane` (≥ hw) floats apart in `x` (a whole number of them),
+/// closed up into `out`.
+pub fn close_up_planes(x: &[f32], plane: usize, hw: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.extend(x.chunks_exact(plane).flat_map(|p| &p[..hw]));
 }
 
 /// Floats of one image's sampled input (1 MiB) up to which a 1×1 stride-2 layer runs on
