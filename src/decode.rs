@@ -223,9 +223,9 @@ pub fn nms(anchors: Vec<Anchor>, iou_threshold: f32) -> Vec<Anchor> {
 }
 
 /// Turn a (C, h, w) map into (h, w, C) in `out`, so that one pixel's channels are contiguous.
-/// Tasks of 64 pixels (`HWC_PIXELS`); where the CPU has AVX2, 16 pixels × 8 channels at a time as
-/// two 8 × 8 transposes in registers (each input cache line read whole), the channels and
-/// pixels that make no whole tile value by value. `paper`'s point map (512 channels of 256²,
+/// Tasks of 64 pixels (`HWC_PIXELS`); where the CPU has AVX2, 16 pixels × 8 channels at a
+/// time as two 8 × 8 transposes in registers (each input cache line read whole), the channels
+/// and pixels that make no whole tile value by value. `paper`'s point map (512 channels of 256²,
 /// 134 MB) took 32 ms on this 2-core Zen against 240 value by value, `default`'s (128 of 80²)
 /// 0.18 against 0.49 (a scratch bench, medians).
 pub fn to_hwc(chw: &[f32], c: usize, hw: usize, out: &mut Vec<f32>) {
