@@ -133,7 +133,7 @@ thread_local! {
 }
 
 /// Bytes of one task's products (25 × cout × its columns) up to which it takes whole rows of
-/// tiles (more than one where [`rows_per_task`] says so); past it, a row goes in pieces.
+/// tiles (more than one up to [`ROWS_BYTES`]); past it, a row goes in pieces.
 const PRODUCT_BYTES: usize = 256 * 1024;
 
 /// Bytes of one task's products up to which it takes more than one row of tiles, where
@@ -316,9 +316,8 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
 /// column 4·(tx0 + j) + q, input column 4·(tx0 + j) + q − 1, zero outside the input, for j <
 /// cp − 1, and of the last column only phase 0 (the fifth column of the tile before it; the
 /// other phases' are left as they were). Each row is first copied into `padded` with its zeros
-/// around it, so that every eight tiles' columns are one 4 × 8 transpose: `default`'s 64 → 96
-/// at 40², whose 17 columns a phase had all gone one by one past the row's ends, laid out in a
-/// third of the time.
+/// around it, so that every eight tiles' columns are one 4 × 8 transpose (the columns past a
+/// row's ends had gone one value at a time: on `default`'s 80² map, 17 of a phase's 25).
 fn lay_out(
     src: &[f32],
     (h, w): (usize, usize),
@@ -338,6 +337,8 @@ fn lay_out(
     let last = (c0 + len - 1).min(w); // one past the last
     let at = first + 1 - c0; // where input column `first` lands
     let inside = last.saturating_sub(first);
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = super::winograd::avx2();
     for (r, out) in lay.chunks_exact_mut(4 * cp).enumerate() {
         let Some(iy) = (row0 + r).checked_sub(1).filter(|&iy| iy < h) else {
             out.fill(0.0);
@@ -353,7 +354,7 @@ fn lay_out(
         let (p2, p3) = rest.split_at_mut(cp);
         p0[tp] = padded[4 * tp];
         #[cfg(target_arch = "x86_64")]
-        if super::winograd::avx2() {
+        if avx2 {
             // SAFETY: padded holds 4·tp floats and more, each phase tp, a multiple of 8.
             unsafe { deinterleave_row(padded.as_ptr(), [p0, p1, p2, p3], tp) };
             continue;
