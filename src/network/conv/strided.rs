@@ -392,27 +392,18 @@ unsafe fn deinterleave_row(src: *const f32, out: [&mut [f32]; 4], tp: usize) {
 }
 
 /// Ask for the padded rows `rows` of one input channel `src` (h × w), the columns a task lays
-/// out (tiles tx0 .., `cp` of them), to be brought into L2. A task's rows of one channel are
-/// short pieces of rows far apart (the stem's: 5 of 1 KiB, 4 MiB apart), which the hardware
-/// prefetchers do not follow from channel to channel: `paper`'s stem ran 1.05×, its 64 → 128
-/// 1.08× faster with the channel two ahead asked for.
+/// out (tiles tx0 .., `cp` of them), to be brought in ([`crate::lanes::prefetch`]). A task's
+/// rows of one channel are short pieces of rows far apart (the stem's: 5 of 1 KiB, 4 MiB
+/// apart), which the hardware prefetchers do not follow from channel to channel: `paper`'s stem
+/// ran 1.05×, its 64 → 128 1.08× faster with the channel two ahead asked for (into L2 then;
+/// into L1, as now, the stem, its 64 → 128 and `default`'s 32 → 64 ran level with that).
 fn prefetch(src: &[f32], h: usize, w: usize, rows: std::ops::Range<usize>, tx0: usize, cp: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
-        let columns = (4 * tx0).saturating_sub(1).min(w)..(4 * (tx0 + cp)).min(w);
-        for r in rows {
-            let Some(iy) = r.checked_sub(1).filter(|&iy| iy < h) else {
-                continue;
-            };
-            for c in columns.clone().step_by(16) {
-                // SAFETY: a prefetch reads nothing; the address lies inside the row anyway.
-                unsafe { _mm_prefetch::<_MM_HINT_T1>(src.as_ptr().add(iy * w + c).cast()) };
-            }
+    let columns = (4 * tx0).saturating_sub(1).min(w)..(4 * (tx0 + cp)).min(w);
+    for r in rows {
+        if let Some(iy) = r.checked_sub(1).filter(|&iy| iy < h) {
+            crate::lanes::prefetch(&src[iy * w + columns.start..iy * w + columns.end]);
         }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (src, h, w, rows, tx0, cp);
 }
 
 /// `out[q][k] = src[4k + q]` for k < 8, q < 4.
