@@ -605,7 +605,8 @@ impl Session {
             inf.min_unknown_points,
             &mut self.clusters,
         );
-        if let Some(rule) = &inf.absorption {
+        // Without both thing and unknown instances none joins, and the members are not listed.
+        if let Some(rule) = inf.absorption.as_ref().filter(|_| fragments::mixed(&seg)) {
             // The members as the stages found them: listed again from the region's labels,
             // the absorption took 0.633–0.643 ms at the median of 45 frames against
             // 0.454–0.469 (two runs, both ways in one process, frame by frame in turn).

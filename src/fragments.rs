@@ -71,7 +71,7 @@ pub fn absorb(
 }
 
 /// Whether `seg` has both known-thing and unknown instances, without which none joins.
-fn mixed(seg: &Segmentation) -> bool {
+pub(crate) fn mixed(seg: &Segmentation) -> bool {
     seg.instances.iter().any(|i| i.is_unknown) && !seg.instances.iter().all(|i| i.is_unknown)
 }
 
