@@ -79,6 +79,13 @@ pub struct BoxGate<'a> {
     pub margin: f32,
 }
 
+impl BoxGate<'_> {
+    /// The anchors' grown boxes, in order.
+    fn grown(&self) -> impl Iterator<Item = GrownBox> + '_ {
+        self.anchors.iter().map(|a| GrownBox::new(a, self.margin))
+    }
+}
+
 /// One grown box in its own frame: the centre, the heading's cosine and sine, and the half
 /// length and half width.
 #[derive(Clone, Copy)]
@@ -103,6 +110,14 @@ impl GrownBox {
         let (dx, dy) = (p[0] - self.center[0], p[1] - self.center[1]);
         let [c, s] = self.cos_sin;
         ((dx * c + dy * s).abs() <= self.half[0]) & ((dy * c - dx * s).abs() <= self.half[1])
+    }
+
+    /// The circle around the centre that holds every point the box may hold: the centre and
+    /// the squared radius (through its corners, a hair wider against [`Self::holds`]'
+    /// rounding).
+    fn circle(&self) -> ([f32; 2], f32) {
+        let reach = self.half[0].hypot(self.half[1]) * (1.0 + 1e-5) + 1e-4;
+        (self.center, reach * reach)
     }
 }
 
@@ -173,17 +188,26 @@ fn fixed_set(
 }
 
 impl Candidates {
-    fn new(points: &[[f32; 3]], centers: &[[f32; 2]], k: usize) -> Self {
+    /// The look-up of `points`' k nearest of `centers`. With the gate's `boxes`, a cell that
+    /// none of them reaches gets no anchor: whichever were nearest, the gate would drop them.
+    fn new(
+        points: &[[f32; 3]],
+        centers: &[[f32; 2]],
+        k: usize,
+        boxes: Option<&[GrownBox]>,
+    ) -> Self {
         // The points' horizontal bounds, chunk by chunk on the pool.
         let none = || ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
         let (lo, hi) = points
             .par_chunks(8192)
             .map(|chunk| {
                 let (mut lo, mut hi) = none();
+                // Compares that compile to vector minima and maxima (the points are finite;
+                // `f32::min` also orders NaN): 0.068 ms against 0.129 on the bench frame.
                 for p in chunk {
                     for a in 0..2 {
-                        lo[a] = lo[a].min(p[a]);
-                        hi[a] = hi[a].max(p[a]);
+                        lo[a] = if p[a] < lo[a] { p[a] } else { lo[a] };
+                        hi[a] = if p[a] > hi[a] { p[a] } else { hi[a] };
                     }
                 }
                 (lo, hi)
@@ -200,14 +224,36 @@ impl Candidates {
             .expect("fewer than 2^32 anchors build a tree");
         let kk = NonZero::new(k).expect("k >= 1");
         let r = CELL * std::f32::consts::FRAC_1_SQRT_2;
+        let circles: Option<Vec<([f32; 2], f32)>> =
+            boxes.map(|b| b.iter().map(GrownBox::circle).collect());
         #[allow(clippy::type_complexity)]
         let lists: Vec<(Vec<u32>, bool, [Option<Vec<u32>>; 4])> = (0..cols * rows)
             .into_par_iter()
             .map(|c| {
+                let (col, row) = (c % cols, c / cols);
                 let q = [
-                    lo[0] + ((c % cols) as f32 + 0.5) * CELL,
-                    lo[1] + ((c / cols) as f32 + 0.5) * CELL,
+                    lo[0] + (col as f32 + 0.5) * CELL,
+                    lo[1] + (row as f32 + 0.5) * CELL,
                 ];
+                if let Some(circles) = &circles {
+                    // The cell's extent; the last column and row also hold what lies past
+                    // them (the grid has at most 4096 of each).
+                    let side = |i: usize, n: usize, a: usize| {
+                        let at = lo[a] + i as f32 * CELL;
+                        (at, if i + 1 == n { f32::INFINITY } else { at + CELL })
+                    };
+                    let ((x0, x1), (y0, y1)) = (side(col, cols, 0), side(row, rows, 1));
+                    // On the bench frame (18 anchors, 1,320 cells), 126 cells are reached, and
+                    // the cells' lists took 0.10 ms against 0.37 (in one process, frame by
+                    // frame in turn).
+                    let reached = |&(c, r2): &([f32; 2], f32)| {
+                        let gap = |c: f32, lo: f32, hi: f32| (lo - c).max(c - hi).max(0.0);
+                        gap(c[0], x0, x1).powi(2) + gap(c[1], y0, y1).powi(2) <= r2
+                    };
+                    if !circles.iter().any(reached) {
+                        return (Vec::new(), true, [None, None, None, None]);
+                    }
+                }
                 let nearest = tree
                     .query(&q)
                     .nearest_n::<SquaredEuclidean<f32>>(kk)
@@ -620,8 +666,10 @@ pub fn associate(
     assert_eq!(things.centers.len(), things.prototypes.len());
     let k = k_nearest.max(1);
     // With no more prototypes than k, every point sees all of them: no search needed.
-    let candidates = (things.prototypes.len() > k && !points.is_empty())
-        .then(|| Candidates::new(points, things.centers, k));
+    let candidates = (things.prototypes.len() > k && !points.is_empty()).then(|| {
+        let boxes: Option<Vec<GrownBox>> = things.gate.map(|g| g.grown().collect());
+        Candidates::new(points, things.centers, k, boxes.as_deref())
+    });
     let step = Step {
         dim,
         things,
@@ -675,11 +723,7 @@ fn one_pass(
             cos_sin: [1.0, 0.0],
             half: [-1.0; 2],
         };
-        g.anchors
-            .iter()
-            .map(|a| GrownBox::new(a, g.margin))
-            .chain([nothing])
-            .collect()
+        g.grown().chain([nothing]).collect()
     });
     // The scorers and means side by side, so that scoring a point reads one array; the things'
     // end with one that never wins (score −∞, or NaN for a non-finite embedding), for the
@@ -1163,6 +1207,7 @@ mod tests {
             (3, 4, None),
             (40, 7, None),
             (40, 4, Some(1.5)),
+            (40, 1, Some(0.0)),
             (3, 4, Some(0.0)),
         ] {
             let things = ThingSet {
@@ -1175,6 +1220,18 @@ mod tests {
             };
             let mut out = Vec::new();
             associate(&points, &emb, f, &things, &stuff, -2.0, k, None, &mut out);
+            if let (Some(gate), true) = (&things.gate, n_things > k) {
+                // Both cells that no grown box reaches (given no anchor) and cells it does.
+                let boxes: Vec<GrownBox> = gate.grown().collect();
+                let c = Candidates::new(&points, things.centers, k, Some(&boxes));
+                let empty = (0..c.fixed.len())
+                    .filter(|&i| c.fixed[i] && c.list(i).is_empty())
+                    .count();
+                assert!(
+                    empty > 0 && empty < c.fixed.len(),
+                    "{empty} cells reached by none"
+                );
+            }
             let (mut unknown, mut gated, mut kept) = (0, 0, 0);
             for (i, p) in points.iter().enumerate() {
                 let phi = &emb[i * f..(i + 1) * f];
@@ -1315,7 +1372,7 @@ mod tests {
             .map(|_| [v(-40.0, 40.0), v(-40.0, 40.0), 0.0])
             .collect();
         for k in [1, 4, 7] {
-            let c = Candidates::new(&points, &centers, k);
+            let c = Candidates::new(&points, &centers, k, None);
             // Every kind of cell occurs: with one set for all their points, with one for some
             // of their quarters, and searched.
             assert!(c.fixed.contains(&true) && c.fixed.contains(&false), "k {k}");
