@@ -534,7 +534,7 @@ fn exp_lanes(x: &[f32; LANES]) -> [f32; LANES] {
 /// Every prototype's scorer and mean, for [`associate`]'s chunks.
 struct Scorers<'a> {
     dim: usize,
-    /// Per thing anchor, then one that never wins.
+    /// Per thing anchor, then one that never wins (see [`Self::nothing`]).
     thing_mu: &'a [f32],
     things: &'a [Scorer],
     stuff_mu: &'a [f32],
@@ -543,6 +543,12 @@ struct Scorers<'a> {
 }
 
 impl Scorers<'_> {
+    /// The thing competitor a point does not have: it scores −∞ without being scored (as
+    /// an empty row of competitors it is passed over in 8 points at a time).
+    fn nothing(&self) -> u32 {
+        self.things.len() as u32 - 1
+    }
+
     /// Competitor r of point i of a chunk whose thing competitors are `sets` (competitor-major,
     /// [`CHUNK`]-long rows): its r-th thing below `sets`' rows, a stuff class from there.
     #[inline]
@@ -563,9 +569,14 @@ impl Scorers<'_> {
 /// the first best wins).
 fn scores_point(sc: &Scorers, phi: &[f32], sets: &[u32], rows: &mut [f32], i: usize) -> i32 {
     let mut best = (-1, sc.unknown);
+    let nothing = sc.nothing();
     for r in 0..rows.len() / CHUNK {
         let (scorer, mu) = sc.competitor(r, sets, i);
-        let v = scorer.score(phi, mu);
+        let v = if r < sets.len() / CHUNK && sets[r * CHUNK + i] == nothing {
+            f32::NEG_INFINITY
+        } else {
+            scorer.score(phi, mu)
+        };
         rows[r * CHUNK + i] = v;
         if v > best.1 {
             best = (r as i32, v);
@@ -605,9 +616,26 @@ unsafe fn scores_avx2(
     assert!(emb.len() == 8 * dim && dim % 8 == 0);
     assert!(i + 8 <= CHUNK && sets.len() % CHUNK == 0);
     let sign = _mm256_set1_ps(-0.0);
+    let minus_inf = _mm256_set1_ps(f32::NEG_INFINITY);
+    let nothing = _mm256_set1_epi32(sc.nothing() as i32);
     let mut best = _mm256_set1_ps(sc.unknown);
     let mut won = _mm256_set1_epi32(-1);
     for r in 0..rows.len() / CHUNK {
+        let out = rows[r * CHUNK + i..][..8].as_mut_ptr();
+        // The lanes whose competitor is the one a point does not have (none in stuff rows).
+        let absent = match r < sets.len() / CHUNK {
+            true => _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                _mm256_loadu_si256(sets[r * CHUNK + i..][..8].as_ptr().cast()),
+                nothing,
+            )),
+            false => _mm256_setzero_ps(),
+        };
+        if _mm256_movemask_ps(absent) == 0xff {
+            // With the shipped model's gate most rows are: the bench frame's association
+            // took 3.49–3.57 ms against 3.67–3.83 (three runs, in one process).
+            _mm256_storeu_ps(out, minus_inf);
+            continue;
+        }
         let (mut hiv, mut off) = ([0f32; 8], [0f32; 8]);
         let mut mu = [std::ptr::null::<f32>(); 8];
         for j in 0..8 {
@@ -622,7 +650,7 @@ unsafe fn scores_avx2(
                 *a = _mm256_add_ps(*a, _mm256_mul_ps(d, d));
             }
         }
-        // −‖φ − μ‖² · 1/(2σ²) + offset, as Scorer::score.
+        // −‖φ − μ‖² · 1/(2σ²) + offset, as Scorer::score; −∞ for the absent competitors.
         let v = _mm256_add_ps(
             _mm256_mul_ps(
                 _mm256_xor_ps(tree_sums8(&acc), sign),
@@ -630,7 +658,8 @@ unsafe fn scores_avx2(
             ),
             _mm256_loadu_ps(off.as_ptr()),
         );
-        _mm256_storeu_ps(rows[r * CHUNK + i..][..8].as_mut_ptr(), v);
+        let v = _mm256_blendv_ps(v, minus_inf, absent);
+        _mm256_storeu_ps(out, v);
         // Strictly better only (a NaN never is): the first best wins, as point by point.
         let better = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
         best = _mm256_blendv_ps(best, v, better);
@@ -726,7 +755,7 @@ fn one_pass(
         g.grown().chain([nothing]).collect()
     });
     // The scorers and means side by side, so that scoring a point reads one array; the things'
-    // end with one that never wins (score −∞, or NaN for a non-finite embedding), for the
+    // end with one that never wins (scored −∞ without its mean: Scorers::nothing), for the
     // competitors a point does not have.
     let mut thing_scorers: Vec<Scorer> = things
         .prototypes
@@ -1113,9 +1142,13 @@ mod tests {
             // 3 thing competitors per point, some the one past the last anchor; embeddings
             // over a wide range (and one NaN), so that a different order of adds would show.
             let (first_stuff, n_rows) = (3, 5);
-            let sets: Vec<u32> = (0..first_stuff * CHUNK)
+            let mut sets: Vec<u32> = (0..first_stuff * CHUNK)
                 .map(|_| (v(0.0, n_things as f64 + 0.99) as u32).min(n_things as u32))
                 .collect();
+            // Two blocks of 8 without their last thing competitor, one of them also without
+            // their first (a row passed over, as the gate leaves most points).
+            sets[2 * CHUNK + 32..2 * CHUNK + 48].fill(n_things as u32);
+            sets[32..40].fill(n_things as u32);
             let mut emb: Vec<f32> = (0..64 * dim)
                 .map(|i| v(-2.0, 2.0) * 10f32.powi((i % 3) as i32 - 2))
                 .collect();
