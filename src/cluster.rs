@@ -210,14 +210,10 @@ impl Dbscan {
     /// Bucket the points into cells of side eps / REACH over three of their coordinates.
     fn sort(&mut self, features: &[f32], dim: usize, eps: f32) {
         // A hair wider than eps, in f64: two points within eps never land two cells apart,
-        // whatever the rounding of their coordinates.
-        let side = eps as f64 * (1.0 + 1e-6) / REACH as f64;
+        // whatever the rounding of their coordinates and of the side's reciprocal.
+        let per_side = REACH as f64 / (eps as f64 * (1.0 + 1e-6));
         let axes = grid_axes(features, dim);
-        let grid = Grid {
-            axes: std::array::from_fn(|a| axes.get(a).copied()),
-            side,
-            ..Grid::default()
-        };
+        let grid = Grid::over(&axes, per_side);
         self.coords.clear();
         self.coords.par_extend(
             features
@@ -248,12 +244,11 @@ impl Dbscan {
                 },
             );
         self.grid = Grid {
-            axes: std::array::from_fn(|a| axes.get(a).copied()),
-            side,
             lo,
             top: std::array::from_fn(|a| {
                 hi[a].saturating_sub(lo[a]).saturating_add(2 * REACH as i64)
             }),
+            ..grid
         };
         // Each axis's field holds c − lo + REACH, in 0 ..= span + 2·REACH: a neighbour's cell,
         // up to REACH away, stays inside its field, so its key is this key plus an offset.
@@ -957,9 +952,10 @@ impl NearCores {
 /// starts and ends.
 #[derive(Clone, Copy, Debug, Default)]
 struct Grid {
-    /// The feature coordinates of the grid axes (None past the feature dimension).
-    axes: [Option<usize>; 3],
-    side: f64,
+    /// The feature coordinates of the grid axes (0 for one past the feature dimension).
+    axes: [usize; 3],
+    /// Per grid axis, cells per unit of its coordinate (0 for one past the dimension).
+    scale: [f64; 3],
     /// The lowest cell coordinate of the sorted points, per axis.
     lo: [i64; 3],
     /// The highest field value of a cell within REACH of a sorted one, per axis: its span
@@ -968,6 +964,15 @@ struct Grid {
 }
 
 impl Grid {
+    /// A grid over `axes` (up to three) of `per_side` cells per unit, its bounds unset.
+    fn over(axes: &[usize], per_side: f64) -> Self {
+        Self {
+            axes: std::array::from_fn(|a| axes.get(a).copied().unwrap_or(0)),
+            scale: std::array::from_fn(|a| if a < axes.len() { per_side } else { 0.0 }),
+            ..Self::default()
+        }
+    }
+
     /// The packed key of cell `c` (see `Dbscan::sort`), whose fields must be in range.
     #[inline]
     fn key(&self, c: &[i64; 3], shifts: [u32; 3]) -> u64 {
@@ -976,11 +981,13 @@ impl Grid {
         })
     }
 
-    /// The cell of a point (its coordinates on the grid axes, 0 on the missing ones).
+    /// The cell of a point (its coordinates on the grid axes, 0 on the missing ones, whose
+    /// scale is 0: the features are finite). Three independent products, without a branch:
+    /// the bench frame's 16k border-only points took 0.45 ms on one thread against 1.05 with
+    /// a division per axis, in a call that was not inlined.
     #[inline]
     fn cell(&self, p: &[f32]) -> [i64; 3] {
-        self.axes
-            .map(|k| k.map_or(0, |k| floor(p[k] as f64 / self.side)))
+        std::array::from_fn(|a| floor(p[self.axes[a]] as f64 * self.scale[a]))
     }
 }
 
