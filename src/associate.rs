@@ -12,9 +12,9 @@ use rayon::prelude::*;
 
 use crate::decode::{Anchor, Prototype};
 use crate::ground::{floor_per_square, GroundGrid};
-use crate::lanes::sq_dist;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
+use crate::lanes::{max, min, sq_dist};
 
 /// Where a point went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -202,12 +202,12 @@ impl Candidates {
             .par_chunks(8192)
             .map(|chunk| {
                 let (mut lo, mut hi) = none();
-                // Compares that compile to vector minima and maxima (the points are finite;
-                // `f32::min` also orders NaN): 0.068 ms against 0.129 on the bench frame.
+                // Minima and maxima without NaN's order (the points are finite): 0.068 ms
+                // against 0.129 with `f32::min`'s on the bench frame.
                 for p in chunk {
                     for a in 0..2 {
-                        lo[a] = if p[a] < lo[a] { p[a] } else { lo[a] };
-                        hi[a] = if p[a] > hi[a] { p[a] } else { hi[a] };
+                        lo[a] = min(p[a], lo[a]);
+                        hi[a] = max(p[a], hi[a]);
                     }
                 }
                 (lo, hi)

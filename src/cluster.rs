@@ -37,7 +37,8 @@ use crate::error::{Error, Result};
 use crate::interp::floor;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
-use crate::lanes::{sq_dist, tree_sum};
+// max and min need no NaN order: the features are checked finite.
+use crate::lanes::{max, min, sq_dist, tree_sum};
 
 /// Largest feature dimension [`dbscan`] accepts (3 + an embedding of up to 29).
 pub const MAX_DIM: usize = 32;
@@ -72,27 +73,6 @@ fn box_gap2(a: (&[f32], &[f32]), b: (&[f32], &[f32])) -> f32 {
     // sq_dist's order of adds: each lane's gap is at most that of any two points of the boxes,
     // so the sum is at most their distance, to the last bit.
     tree_sum(&acc)
-}
-
-/// The larger of two finite floats, as one vector instruction (`f32::max` also orders NaN,
-/// which costs a compare and a blend a lane); the features are checked finite.
-#[inline(always)]
-fn max(a: f32, b: f32) -> f32 {
-    if a > b {
-        a
-    } else {
-        b
-    }
-}
-
-/// The smaller of two finite floats, as [`max`].
-#[inline(always)]
-fn min(a: f32, b: f32) -> f32 {
-    if a < b {
-        a
-    } else {
-        b
-    }
 }
 
 /// DBSCAN of `features` (`n × dim`, row-major). Returns one label per point: 0, 1, … or −1.

@@ -7,6 +7,7 @@
 use rayon::prelude::*;
 
 use crate::config::{Roi, GROUND_CELL};
+use crate::lanes::{max, min};
 
 /// The [`GROUND_CELL`] squares over a region's x and y ranges, numbered row by row (y outer).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -91,9 +92,11 @@ pub fn floor_per_square<T: Sync>(
     squares: usize,
     at: impl Fn(&T) -> (usize, f32) + Sync,
 ) -> Vec<f32> {
-    // The two lowest of (a, b), a ≤ b, and z; or of two such pairs.
-    let add = |(a, b): (f32, f32), z: f32| (a.min(z), b.min(a.max(z)));
-    let merge = |(a, b): (f32, f32), (c, d): (f32, f32)| (a.min(c), b.min(d).min(a.max(c)));
+    // The two lowest of (a, b), a ≤ b, and z; or of two such pairs. (Heights are never NaN: the
+    // bench frame's floor of 117k points took 0.78–0.81 ms with these minima against 0.92–0.93
+    // with `f32::min`'s, in a slow spell.)
+    let add = |(a, b): (f32, f32), z: f32| (min(a, z), min(b, max(a, z)));
+    let merge = |(a, b): (f32, f32), (c, d): (f32, f32)| (min(a, c), min(min(b, d), max(a, c)));
     let piece = items.len().div_ceil(rayon::current_num_threads()).max(1);
     let none = (f32::INFINITY, f32::INFINITY);
     items

@@ -1,5 +1,27 @@
 //! The squared distance the association scores (eq. (1)) and DBSCAN (eq. (2)) both run on, in
-//! 8-float blocks that compile to vector instructions; and a prefetch hint for gathers.
+//! 8-float blocks that compile to vector instructions; the minimum and maximum of floats that
+//! are never NaN; and a prefetch hint for gathers.
+
+/// The larger of two floats that are not NaN, as one vector instruction (`f32::max` also
+/// orders NaN, which costs a compare and a blend a lane).
+#[inline(always)]
+pub fn max(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// The smaller of two floats that are not NaN, as [`max`].
+#[inline(always)]
+pub fn min(a: f32, b: f32) -> f32 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
 
 /// ‖a − b‖²: blocks of 8 accumulated lane by lane, the lanes summed as a tree (a short chain of
 /// dependent adds), then the rest of a length that is not a multiple of 8. Two blocks (16
