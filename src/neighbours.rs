@@ -11,9 +11,16 @@
 
 use std::ops::ControlFlow;
 
+use rayon::prelude::*;
+
+use crate::lanes::{max, min};
+
 /// Most cells per point: points spread thin over a wide box get wider cells instead of a
 /// table of empty ones (any side of at least the radius finds every point within it).
 const CELLS_PER_POINT: usize = 16;
+
+/// Points per task of a build's passes on the pool.
+const PIECE: usize = 4096;
 
 /// Cells a grid may have whatever its number of points.
 const MIN_CELLS: usize = 256;
@@ -54,17 +61,31 @@ impl PlaneCells {
         assert!(radius > 0.0, "radius {radius}");
         self.given.clear();
         self.given.extend(points);
-        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        let none = || ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
         // The box of the finite coordinates (a non-finite one goes to an edge cell, and no
-        // distance to it is within the radius).
-        for (_, p) in &self.given {
-            for a in 0..2 {
-                if p[a].is_finite() {
-                    lo[a] = lo[a].min(p[a]);
-                    hi[a] = hi[a].max(p[a]);
+        // distance to it is within the radius), piece by piece on the pool, and then the cells.
+        // On one thread the two made the noise attach take 1.65 ms against 1.42 on the bench
+        // frames' 21k clustered points (in one process, frame by frame in turn).
+        let (mut lo, mut hi) = self
+            .given
+            .par_chunks(PIECE)
+            .map(|piece| {
+                let (mut lo, mut hi) = none();
+                for (_, p) in piece {
+                    for a in 0..2 {
+                        let finite = p[a].is_finite();
+                        lo[a] = min(lo[a], if finite { p[a] } else { f32::INFINITY });
+                        hi[a] = max(hi[a], if finite { p[a] } else { f32::NEG_INFINITY });
+                    }
                 }
-            }
-        }
+                (lo, hi)
+            })
+            .reduce(none, |(l0, h0), (l1, h1)| {
+                (
+                    std::array::from_fn(|a| min(l0[a], l1[a])),
+                    std::array::from_fn(|a| max(h0[a], h1[a])),
+                )
+            });
         for a in 0..2 {
             if lo[a] > hi[a] {
                 (lo[a], hi[a]) = (0.0, 0.0);
@@ -90,7 +111,7 @@ impl PlaneCells {
         };
         self.cells.clear();
         self.cells
-            .extend(self.given.iter().map(|(_, p)| cell_of(p)));
+            .par_extend((self.given.par_iter().with_min_len(PIECE)).map(|(_, p)| cell_of(p)));
         let start = &mut self.start;
         start.clear();
         start.resize(nx * ny + 1, 0);
