@@ -203,7 +203,7 @@ impl Candidates {
             .map(|chunk| {
                 let (mut lo, mut hi) = none();
                 // Minima and maxima without NaN's order (the points are finite): 0.068 ms
-                // against 0.129 with `f32::min`'s on the bench frame.
+                // against 0.129 with `f32::min`'s on a Sim4D `rare` sequence's frames.
                 for p in chunk {
                     for a in 0..2 {
                         lo[a] = min(p[a], lo[a]);
@@ -243,9 +243,9 @@ impl Candidates {
                         (at, if i + 1 == n { f32::INFINITY } else { at + CELL })
                     };
                     let ((x0, x1), (y0, y1)) = (side(col, cols, 0), side(row, rows, 1));
-                    // On the bench frame (18 anchors, 1,320 cells), 126 cells are reached, and
-                    // the cells' lists took 0.10 ms against 0.37 (in one process, frame by
-                    // frame in turn).
+                    // On a Sim4D `rare` sequence's frames (18 anchors, 1,320 cells), 126 cells
+                    // are reached, and the cells' lists took 0.10 ms against 0.37 (in one
+                    // process, frame by frame in turn).
                     let reached = |&(c, r2): &([f32; 2], f32)| {
                         let gap = |c: f32, lo: f32, hi: f32| (lo - c).max(c - hi).max(0.0);
                         gap(c[0], x0, x1).powi(2) + gap(c[1], y0, y1).powi(2) <= r2
@@ -631,7 +631,7 @@ unsafe fn scores_avx2(
             false => _mm256_setzero_ps(),
         };
         if _mm256_movemask_ps(absent) == 0xff {
-            // With the shipped model's gate most rows are: the bench frame's association
+            // With the shipped model's gate most rows are: a `rare` sequence's association
             // took 3.49–3.57 ms against 3.67–3.83 (three runs, in one process).
             _mm256_storeu_ps(out, minus_inf);
             continue;

@@ -963,8 +963,8 @@ impl Grid {
 
     /// The cell of a point (its coordinates on the grid axes, 0 on the missing ones, whose
     /// scale is 0: the features are finite). Three independent products, without a branch:
-    /// the bench frame's 16k border-only points took 0.45 ms on one thread against 1.05 with
-    /// a division per axis, in a call that was not inlined.
+    /// a Sim4D `rare` frame's 16k border-only points took 0.45 ms on one thread against 1.05
+    /// with a division per axis, in a call that was not inlined.
     #[inline]
     fn cell(&self, p: &[f32]) -> [i64; 3] {
         std::array::from_fn(|a| floor(p[self.axes[a]] as f64 * self.scale[a]))

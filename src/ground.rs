@@ -93,8 +93,8 @@ pub fn floor_per_square<T: Sync>(
     at: impl Fn(&T) -> (usize, f32) + Sync,
 ) -> Vec<f32> {
     // The two lowest of (a, b), a ≤ b, and z; or of two such pairs. (Heights are never NaN: the
-    // bench frame's floor of 117k points took 0.78–0.81 ms with these minima against 0.92–0.93
-    // with `f32::min`'s, in a slow spell.)
+    // floor of a Sim4D `rare` frame's 117k points took 0.78–0.81 ms with these minima against
+    // 0.92–0.93 with `f32::min`'s, in a slow spell; the bench frame's, 0.37–0.38 against 0.45.)
     let add = |(a, b): (f32, f32), z: f32| (min(a, z), min(b, max(a, z)));
     let merge = |(a, b): (f32, f32), (c, d): (f32, f32)| (min(a, c), min(min(b, d), max(a, c)));
     let piece = items.len().div_ceil(rayon::current_num_threads()).max(1);

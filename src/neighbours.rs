@@ -64,8 +64,9 @@ impl PlaneCells {
         let none = || ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
         // The box of the finite coordinates (a non-finite one goes to an edge cell, and no
         // distance to it is within the radius), piece by piece on the pool, and then the cells.
-        // On one thread the two made the noise attach take 1.65 ms against 1.42 on the bench
-        // frames' 21k clustered points (in one process, frame by frame in turn).
+        // On one thread the two made the noise attach take 1.65 ms against 1.42 on a Sim4D
+        // `rare` sequence's 21k clustered points a frame (in one process, frame by frame in
+        // turn); 1.16–1.19 against 1.12–1.13 on the bench frame's.
         let (mut lo, mut hi) = self
             .given
             .par_chunks(PIECE)
