@@ -873,6 +873,12 @@ fn one_pass(
                 let mut denom = u;
                 for r in 0..n_rows {
                     let row = lane(r);
+                    // A competitor no point of the block has adds e^−∞ = 0 in every lane:
+                    // a `rare` sequence's association took 3.14–3.20 ms skipping those against
+                    // 3.24–3.26 (three runs, in one process).
+                    if row.iter().all(|&v| v == f32::NEG_INFINITY) {
+                        continue;
+                    }
                     let e = exp_lanes(&std::array::from_fn(|l| row[l] - max[l]));
                     for (d, e) in denom.iter_mut().zip(e) {
                         *d += e;
