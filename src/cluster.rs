@@ -85,7 +85,8 @@ pub fn dbscan(features: &[f32], dim: usize, eps: f32, min_points: usize) -> Resu
 /// DBSCAN with its working memory kept between calls (one per [`crate::Session`]).
 #[derive(Debug, Default)]
 pub struct Dbscan {
-    /// (cell, original index) of every point; sorted where the cells do not pack into a u64.
+    /// (cell, original index) of every point, where the cells do not pack into a u64 (then
+    /// sorted); untouched where they do.
     coords: Vec<([i64; 3], u32)>,
     /// (packed cell, original index): what is sorted when the cells pack into a u64, and the
     /// radix sort's second buffer.
@@ -194,35 +195,30 @@ impl Dbscan {
         let per_side = REACH as f64 / (eps as f64 * (1.0 + 1e-6));
         let axes = grid_axes(features, dim);
         let grid = Grid::over(&axes, per_side);
-        self.coords.clear();
-        self.coords.par_extend(
-            features
-                .par_chunks_exact(dim)
-                .enumerate()
-                .map(|(i, p)| (grid.cell(p), i as u32)),
-        );
-        let (lo, hi) = self
-            .coords
-            .par_iter()
-            .fold(
-                || ([i64::MAX; 3], [i64::MIN; 3]),
-                |(mut lo, mut hi), (c, _)| {
+        // The lowest and highest cell on each axis: those of the lowest and highest coordinate,
+        // as a cell never decreases with its coordinate. So the cells are worked out once, for
+        // the keys: the sort of 17k points in clumps took 0.65–0.67 ms against 0.79–1.03 with
+        // every point's cell kept for its bounds (the best of 300 calls, two runs each).
+        let none = || ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        let (lo, hi) = features
+            .par_chunks(dim * 4096)
+            .map(|chunk| {
+                let (mut lo, mut hi) = none();
+                for p in chunk.chunks_exact(dim) {
                     for a in 0..3 {
-                        lo[a] = lo[a].min(c[a]);
-                        hi[a] = hi[a].max(c[a]);
+                        lo[a] = min(lo[a], p[grid.axes[a]]);
+                        hi[a] = max(hi[a], p[grid.axes[a]]);
                     }
-                    (lo, hi)
-                },
-            )
-            .reduce(
-                || ([i64::MAX; 3], [i64::MIN; 3]),
-                |(lo, hi), (l, h)| {
-                    (
-                        std::array::from_fn(|a| lo[a].min(l[a])),
-                        std::array::from_fn(|a| hi[a].max(h[a])),
-                    )
-                },
-            );
+                }
+                (lo, hi)
+            })
+            .reduce(none, |(lo, hi), (l, h)| {
+                (
+                    std::array::from_fn(|a| min(lo[a], l[a])),
+                    std::array::from_fn(|a| max(hi[a], h[a])),
+                )
+            });
+        let (lo, hi) = (grid.cell_at(lo), grid.cell_at(hi));
         self.grid = Grid {
             lo,
             top: std::array::from_fn(|a| {
@@ -240,7 +236,7 @@ impl Dbscan {
         });
         self.index.clear();
         self.cell_start.clear();
-        let n = self.coords.len();
+        let n = features.len() / dim;
         if bits.iter().sum::<u32>() <= 63 {
             // The packed keys' order is the cells' lexicographic order, and the (key, index)
             // pairs sort by radix (the 32-byte (cell, index) sort is for the rest).
@@ -248,9 +244,8 @@ impl Dbscan {
             let grid = self.grid;
             self.keys.clear();
             self.keys.par_extend(
-                self.coords
-                    .par_iter()
-                    .map(|(c, i)| (grid.key(c, shifts), *i)),
+                (features.par_chunks_exact(dim).enumerate())
+                    .map(|(i, p)| (grid.key(&grid.cell(p), shifts), i as u32)),
             );
             radix_sort(&mut self.keys, &mut self.keys_tmp, bits.iter().sum());
             self.index.par_extend(self.keys.par_iter().map(|&(_, i)| i));
@@ -268,6 +263,11 @@ impl Dbscan {
                 shifts,
             };
         } else {
+            let grid = self.grid;
+            self.coords.clear();
+            self.coords.par_extend(
+                (features.par_chunks_exact(dim).enumerate()).map(|(i, p)| (grid.cell(p), i as u32)),
+            );
             self.coords.par_sort_unstable();
             self.index
                 .par_extend(self.coords.par_iter().map(|&(_, i)| i));
@@ -967,7 +967,13 @@ impl Grid {
     /// with a division per axis, in a call that was not inlined.
     #[inline]
     fn cell(&self, p: &[f32]) -> [i64; 3] {
-        std::array::from_fn(|a| floor(p[self.axes[a]] as f64 * self.scale[a]))
+        self.cell_at(std::array::from_fn(|a| p[self.axes[a]]))
+    }
+
+    /// The cell at coordinates `x` on the grid axes (any value on a missing one).
+    #[inline]
+    fn cell_at(&self, x: [f32; 3]) -> [i64; 3] {
+        std::array::from_fn(|a| floor(x[a] as f64 * self.scale[a]))
     }
 }
 
