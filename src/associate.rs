@@ -14,7 +14,7 @@ use crate::decode::{Anchor, Prototype};
 use crate::ground::{floor_per_square, GroundGrid};
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::tree_sums8;
-use crate::lanes::{max, min, sq_dist};
+use crate::lanes::{bounds, sq_dist};
 
 /// Where a point went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -196,28 +196,8 @@ impl Candidates {
         k: usize,
         boxes: Option<&[GrownBox]>,
     ) -> Self {
-        // The points' horizontal bounds, chunk by chunk on the pool.
-        let none = || ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        let (lo, hi) = points
-            .par_chunks(8192)
-            .map(|chunk| {
-                let (mut lo, mut hi) = none();
-                // Minima and maxima without NaN's order (the points are finite): 0.068 ms
-                // against 0.129 with `f32::min`'s on a Sim4D `rare` sequence's frames.
-                for p in chunk {
-                    for a in 0..2 {
-                        lo[a] = min(p[a], lo[a]);
-                        hi[a] = max(p[a], hi[a]);
-                    }
-                }
-                (lo, hi)
-            })
-            .reduce(none, |(l0, h0), (l1, h1)| {
-                (
-                    [l0[0].min(l1[0]), l0[1].min(l1[1])],
-                    [h0[0].max(h1[0]), h0[1].max(h1[1])],
-                )
-            });
+        // The points' horizontal bounds.
+        let (lo, hi) = bounds(points, 8192, |p| [p[0], p[1]]);
         let count = |a: usize| (((hi[a] - lo[a]) / CELL).floor() as usize + 1).min(4096);
         let (cols, rows) = (count(0), count(1));
         let tree = ImmutableKdTree::<f32, 2>::new_from_slice(centers)

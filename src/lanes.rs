@@ -1,6 +1,8 @@
 //! The squared distance the association scores (eq. (1)) and DBSCAN (eq. (2)) both run on, in
 //! 8-float blocks that compile to vector instructions; the minimum and maximum of floats that
-//! are never NaN; and a prefetch hint for gathers.
+//! are never NaN, and the box of many points by them; and a prefetch hint for gathers.
+
+use rayon::prelude::*;
 
 /// The larger of two floats that are not NaN, as one vector instruction (`f32::max` also
 /// orders NaN, which costs a compare and a blend a lane).
@@ -21,6 +23,36 @@ pub fn min(a: f32, b: f32) -> f32 {
     } else {
         b
     }
+}
+
+/// The lowest and highest of each of the D coordinates `at` gives the items (+∞ and −∞ where
+/// there are none), `piece` items a task on the pool; a NaN coordinate counts for nothing. By
+/// [`min`] and [`max`], each item's coordinate first: `f32::min`'s order of NaN took the
+/// association's bounds of a Sim4D `rare` frame's 117k points 0.129 ms against 0.068.
+pub fn bounds<T: Sync, const D: usize>(
+    items: &[T],
+    piece: usize,
+    at: impl Fn(&T) -> [f32; D] + Sync,
+) -> ([f32; D], [f32; D]) {
+    let none = || ([f32::INFINITY; D], [f32::NEG_INFINITY; D]);
+    items
+        .par_chunks(piece.max(1))
+        .map(|chunk| {
+            let (mut lo, mut hi) = none();
+            for p in chunk.iter().map(&at) {
+                for a in 0..D {
+                    lo[a] = min(p[a], lo[a]);
+                    hi[a] = max(p[a], hi[a]);
+                }
+            }
+            (lo, hi)
+        })
+        .reduce(none, |(l0, h0), (l1, h1)| {
+            (
+                std::array::from_fn(|a| min(l1[a], l0[a])),
+                std::array::from_fn(|a| max(h1[a], h0[a])),
+            )
+        })
 }
 
 /// ‖a − b‖²: blocks of 8 accumulated lane by lane, the lanes summed as a tree (a short chain of
@@ -189,5 +221,40 @@ mod tests {
                 "length {n}"
             );
         }
+    }
+
+    #[test]
+    fn bounds_pass_over_nan_and_split_into_pieces() {
+        // 10k points in pieces of 100, a NaN coordinate in the first and in the last piece.
+        let mut points: Vec<[f32; 2]> = (0..10_000)
+            .map(|i| [(i as f32 * 0.37).sin() * 5.0, (i as f32 * 0.91).cos() * 3.0])
+            .collect();
+        points[3][0] = f32::NAN;
+        points[9_998][1] = f32::NAN;
+        let want = |a: usize, pick: fn(f32, f32) -> f32, start: f32| {
+            points
+                .iter()
+                .map(|p| p[a])
+                .filter(|v| !v.is_nan())
+                .fold(start, pick)
+        };
+        let (lo, hi) = bounds(&points, 100, |p| *p);
+        for a in 0..2 {
+            assert_eq!(lo[a], want(a, f32::min, f32::INFINITY), "axis {a}");
+            assert_eq!(hi[a], want(a, f32::max, f32::NEG_INFINITY), "axis {a}");
+        }
+        // A NaN between a piece's extremes and the points after them.
+        let three = vec![[-1.0, 9.0], [f32::NAN; 2], [5.0, 0.0]];
+        assert_eq!(bounds(&three, 3, |p| *p), ([-1.0, 0.0], [5.0, 9.0]));
+        // None at all: an empty box.
+        let none: Vec<[f32; 2]> = vec![[f32::NAN; 2]; 3];
+        assert_eq!(
+            bounds(&none, 1, |p| *p),
+            ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2])
+        );
+        assert_eq!(
+            bounds(&[] as &[[f32; 1]], 1, |p| *p),
+            ([f32::INFINITY], [f32::NEG_INFINITY])
+        );
     }
 }

@@ -13,7 +13,7 @@ use std::ops::ControlFlow;
 
 use rayon::prelude::*;
 
-use crate::lanes::{max, min};
+use crate::lanes::bounds;
 
 /// Most cells per point: points spread thin over a wide box get wider cells instead of a
 /// table of empty ones (any side of at least the radius finds every point within it).
@@ -61,32 +61,13 @@ impl PlaneCells {
         assert!(radius > 0.0, "radius {radius}");
         self.given.clear();
         self.given.extend(points);
-        let none = || ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-        // The box of the finite coordinates (a non-finite one goes to an edge cell, and no
-        // distance to it is within the radius), piece by piece on the pool, and then the cells.
-        // On one thread the two made the noise attach take 1.65 ms against 1.42 on a Sim4D
-        // `rare` sequence's 21k clustered points a frame (in one process, frame by frame in
-        // turn); 1.16–1.19 against 1.12–1.13 on the bench frame's.
-        let (mut lo, mut hi) = self
-            .given
-            .par_chunks(PIECE)
-            .map(|piece| {
-                let (mut lo, mut hi) = none();
-                for (_, p) in piece {
-                    for a in 0..2 {
-                        let finite = p[a].is_finite();
-                        lo[a] = min(lo[a], if finite { p[a] } else { f32::INFINITY });
-                        hi[a] = max(hi[a], if finite { p[a] } else { f32::NEG_INFINITY });
-                    }
-                }
-                (lo, hi)
-            })
-            .reduce(none, |(l0, h0), (l1, h1)| {
-                (
-                    std::array::from_fn(|a| min(l0[a], l1[a])),
-                    std::array::from_fn(|a| max(h0[a], h1[a])),
-                )
-            });
+        // The box of the finite coordinates (a non-finite one, as NaN, counts for nothing: it
+        // goes to an edge cell, and no distance to it is within the radius), on the pool, and
+        // then the cells. On one thread the two made the noise attach take 1.65 ms against 1.42
+        // on a Sim4D `rare` sequence's 21k clustered points a frame (in one process, frame by
+        // frame in turn); 1.16–1.19 against 1.12–1.13 on the bench frame's.
+        let finite = |v: f32| if v.is_finite() { v } else { f32::NAN };
+        let (mut lo, mut hi) = bounds(&self.given, PIECE, |(_, p)| [finite(p[0]), finite(p[1])]);
         for a in 0..2 {
             if lo[a] > hi[a] {
                 (lo[a], hi[a]) = (0.0, 0.0);
