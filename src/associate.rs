@@ -116,9 +116,14 @@ impl GrownBox {
     /// the squared radius (through its corners, a hair wider against [`Self::holds`]'
     /// rounding).
     fn circle(&self) -> ([f32; 2], f32) {
-        let reach = self.half[0].hypot(self.half[1]) * (1.0 + 1e-5) + 1e-4;
+        let reach = a_hair_wider(self.half[0].hypot(self.half[1]));
         (self.center, reach * reach)
     }
+}
+
+/// A distance bound made a hair wider, against the rounding of the exact test it stands for.
+fn a_hair_wider(d: f32) -> f32 {
+    d * (1.0 + 1e-5) + 1e-4
 }
 
 /// Side of the cells over which the k nearest anchors are looked up (m).
@@ -240,7 +245,7 @@ impl Candidates {
                     .execute();
                 let dk = nearest.last().map_or(0.0, |n| n.distance.sqrt());
                 // A hair more than the bound, against rounding; the exact choice is per point.
-                let reach = (dk + 2.0 * r) * (1.0 + 1e-5) + 1e-4;
+                let reach = a_hair_wider(dk + 2.0 * r);
                 let mut v: Vec<u32> = tree
                     .query(&q)
                     .within::<SquaredEuclidean<f32>>(reach * reach)
