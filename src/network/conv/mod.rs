@@ -300,23 +300,30 @@ fn prepare_rows(
     if shape.kernel != 1 {
         d.fill(0.0);
     }
+    let band = rows.len();
     for (r, row_index) in rows.enumerate() {
         let at = r * prep.wq;
         if shape.kernel == 1 {
             let out = &mut d[at..at + prep.wq];
+            // The same row of the next band (a worker's next task, as a rayon range splits),
+            // asked for now: a band reads one row of each of many planes far apart, which the
+            // hardware prefetcher does not follow. `paper`'s 128 → 17 at 256² took 0.91 of its
+            // time, 128 → 21 0.83–0.85, 64 → 128 stride 2 0.93 (calls interleaved one by one).
+            let next = (row_index + band) * s * w;
+            if let Some(ahead) = src.get(next..next + w) {
+                crate::lanes::prefetch(ahead);
+            }
             let Some(row) = src.get(row_index * s * w..row_index * s * w + w) else {
                 out.fill(0.0);
                 continue;
             };
+            // Stride 2 samples every other pixel: a row's ⌈w / 2⌉.
             let filled = if s == 1 {
                 out[..w].copy_from_slice(row);
                 w
             } else {
-                let mut n = 0;
-                for (o, v) in out.iter_mut().zip(row.iter().step_by(s)) {
-                    *o = *v;
-                    n += 1;
-                }
+                let n = w.div_ceil(2);
+                even_samples(row, &mut out[..n]);
                 n
             };
             out[filled..].fill(0.0);
@@ -1664,6 +1671,8 @@ mod tests {
         // each pass adding to what the last stored; blocks of 6 and 4 channels, padded ones.
         (2, 101, 10, 5, 600, 3, 2),
         (1, 300, 2, 3, 1024, 1, 2),
+        // A 1×1 stride-2 layer on the bands (16-pixel output rows) from rows of odd width.
+        (1, 3, 5, 6, 31, 1, 2),
         // Maps of ≥ 64² outputs and ≥ 64 channels, whose rows run channel blocks outer.
         (1, 5, 70, 64, 64, 1, 1),
         (1, 3, 64, 128, 130, 3, 2),
