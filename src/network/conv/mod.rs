@@ -11,9 +11,10 @@
 //! still in registers' reach. A 1×1 layer is one long row per image where its planes allow
 //! (stride 1 read in place; stride 2 with short output rows first sampled into such planes).
 //!
-//! Three kernels take over where they are faster (with AVX2; [`kernel`] picks): [`winograd`]
-//! runs the 3×3 stride-1 layers; [`strided`], Winograd's minimal filtering split by even and
-//! odd samples, the 3×3 stride-2 layers with channels enough, except those of small maps whose
+//! Three kernels take over where they are faster (with AVX2; [`kernel`] picks): [`winograd4`]
+//! (Winograd's F(4×4, 3×3)) runs the 3×3 stride-1 layers; [`strided`], Winograd's minimal
+//! filtering split by even and odd samples, the 3×3 stride-2 layers with channels enough
+//! (both on [`strided`]'s tiling and [`winograd`]'s matrix products), except those of small maps whose
 //! output rows are not whole register tiles, which [`channels`] runs (its vectors run over
 //! output channels), as it runs the other such stride-2 layers.
 //!
@@ -33,6 +34,7 @@ use rayon::prelude::*;
 mod channels;
 mod strided;
 mod winograd;
+mod winograd4;
 
 const LANES: usize = 8;
 
@@ -95,15 +97,14 @@ pub struct PackedConv {
     /// The first channel and the width (NJ or NJ_NARROW) of every block.
     blocks: Vec<(usize, usize)>,
     bias: Vec<f32>,
-    /// The Winograd transform of the weights, for the shapes [`winograd`] runs.
-    winograd: Option<winograd::WinogradWeights>,
     /// The weights in groups of output channels, for the calls [`channels`] runs: packed from
     /// `weights` on the first such call (whether a call runs there depends on its input size,
     /// so layers that never do keep one copy of their weights).
     channels: std::sync::OnceLock<channels::ChannelWeights>,
-    /// The weights' transform for the calls [`strided`] runs, made on the first such call (as
-    /// `channels`: a layer whose calls all run on [`channels`] never needs it).
-    strided: std::sync::OnceLock<strided::StridedWeights>,
+    /// The weights' transform for the calls [`strided`] or [`winograd4`] runs (whichever covers
+    /// the layer's stride), made on the first such call (as `channels`: a layer whose calls all
+    /// run on [`channels`] never needs it).
+    minimal: std::sync::OnceLock<strided::MinimalWeights>,
 }
 
 impl PackedConv {
@@ -132,16 +133,13 @@ impl PackedConv {
             padded[..cout].copy_from_slice(b);
         }
         let bias = padded;
-        let winograd = winograd::covers(&shape)
-            .then(|| winograd::WinogradWeights::new(&shape, weight, &blocks));
         Self {
             shape,
             weights,
             blocks,
             bias,
-            winograd,
             channels: std::sync::OnceLock::new(),
-            strided: std::sync::OnceLock::new(),
+            minimal: std::sync::OnceLock::new(),
         }
     }
 
@@ -215,7 +213,7 @@ const PASS_FLOATS: usize = 144 * 1024;
 thread_local! {
     /// One band of prepared input rows of a direct convolution, per worker.
     static BAND: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-    /// The padded, phase-split input of a Winograd call on the calling thread, reused.
+    /// The sampled input of a [`sampled_1x1`] call on the calling thread, reused.
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     /// A spaced-apart input closed up for a kernel that reads planes of h·w (see [`run`]).
     static SPACED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
@@ -271,15 +269,6 @@ impl Prep {
             direct,
         }
     }
-}
-
-/// Lay out one image (cin, h, w) as `prep` says.
-fn prepare(shape: &ConvShape, x: &[f32], h: usize, w: usize, prep: Prep, dst: &mut [f32]) {
-    let rows = prep.plane / prep.wq;
-    let phases = prep.image / (shape.cin * prep.plane);
-    dst.par_chunks_mut(phases * prep.plane)
-        .zip(x.par_chunks(h * w))
-        .for_each(|(d, src)| prepare_rows(shape, src, h, w, prep, 0..rows, d));
 }
 
 /// Prepared rows `rows` of one input channel `src` (h, w) into `d` (its phases, `prep.plane`
@@ -683,7 +672,7 @@ fn check(packed: &PackedConv, call: Call) -> Result<usize> {
 /// The kernels of this module, one of which runs each call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kernel {
-    Winograd,
+    Winograd4,
     Channels,
     Strided,
     Sampled,
@@ -694,8 +683,8 @@ enum Kernel {
 /// faster than those after it (see their modules).
 fn kernel(shape: &ConvShape, n: usize, h: usize, w: usize) -> Kernel {
     let strided = strided::covers(shape);
-    if winograd::covers(shape) {
-        Kernel::Winograd
+    if winograd4::covers(shape) {
+        Kernel::Winograd4
     } else if strided && strided::tiles(shape, h, w) >= strided::OVER_CHANNELS_TILES {
         Kernel::Strided
     } else if channels::covers(shape) && channels::runs(shape, n, h, w) {
@@ -721,7 +710,7 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
     // bands (which copy their rows anyway); for the others they are closed up first.
     let spaced = call.plane != call.h * call.w;
     let reads_spaced = match kernel {
-        Kernel::Strided => true,
+        Kernel::Strided | Kernel::Winograd4 => true,
         Kernel::Direct => packed.shape.kernel != 1,
         _ => false,
     };
@@ -739,13 +728,6 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
         return;
     }
     match kernel {
-        Kernel::Winograd => {
-            let wino = packed
-                .winograd
-                .as_ref()
-                .expect("packed where winograd covers");
-            scratch(&|buf| winograd::forward(packed, wino, call, out, buf));
-        }
         Kernel::Channels => {
             let weights = packed
                 .channels
@@ -754,9 +736,15 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
         }
         Kernel::Strided => {
             let weights = packed
-                .strided
-                .get_or_init(|| strided::StridedWeights::new(packed));
-            strided::forward(packed, weights, call, out);
+                .minimal
+                .get_or_init(|| strided::MinimalWeights::new(packed));
+            strided::forward(packed, strided::STRIDE_2, weights, call, out);
+        }
+        Kernel::Winograd4 => {
+            let weights = packed
+                .minimal
+                .get_or_init(|| strided::MinimalWeights::transformed(packed, winograd4::gt));
+            strided::forward(packed, winograd4::F4X4, weights, call, out);
         }
         Kernel::Sampled => scratch(&|buf| sampled_1x1(packed, call, out, buf)),
         Kernel::Direct => direct(packed, packed.shape, call, out),
@@ -1840,7 +1828,7 @@ mod tests {
     }
 
     #[test]
-    fn winograd_matches_the_direct_kernel() {
+    fn winograd4_matches_the_direct_kernel() {
         // Odd and even sizes, widths under, at and over a vector of tiles, cout not a multiple
         // of 6, several images; bias, residual and ReLU fused.
         for (i, &(n, cin, cout, h, w)) in [
@@ -1851,12 +1839,14 @@ mod tests {
             (1, 5, 13, 1, 1),
             (1, 4, 7, 2, 50),
             // Several rows of tiles per task, laid end to end: the `default` preset's 64 → 64 at
-            // 40² (2 rows of 20 tiles) and 96 → 96 at 20² (5 rows of 10); 15 tiles a row (the
-            // last vector's padding past the task's columns), a last task with fewer rows.
+            // 40² (rows of 10 tiles) and 96 → 96 at 20² (of 5); a last task with fewer rows.
             (1, 64, 64, 40, 40),
             (1, 96, 96, 20, 20),
             (2, 6, 9, 17, 30),
             (1, 8, 12, 13, 12),
+            // A row wider than a task (pieces of 40 tiles, the last one short), its 128 input
+            // channels in passes, each adding to the last one's products.
+            (1, 128, 40, 6, 1030),
         ]
         .iter()
         .enumerate()
@@ -1868,11 +1858,11 @@ mod tests {
                 stride: 1,
                 pad: 1,
             };
-            if !winograd::covers(&shape) {
+            if !winograd4::covers(&shape) {
                 return; // no AVX2 here: the direct kernel runs these shapes anyway
             }
-            let packed = against_direct(shape, n, h, w, 500 + i as u64, 1e-5, i);
-            assert!(packed.winograd.is_some());
+            assert_eq!(kernel(&shape, n, h, w), Kernel::Winograd4);
+            against_direct(shape, n, h, w, 500 + i as u64, 1e-5, i);
         }
     }
 
@@ -1928,8 +1918,8 @@ mod tests {
             return; // the direct kernel runs these shapes anyway
         }
         let strided_kernel = |packed: &PackedConv, call: Call, out: SyncPtr| {
-            let weights = strided::StridedWeights::new(packed);
-            strided::forward(packed, &weights, call, out);
+            let weights = strided::MinimalWeights::new(packed);
+            strided::forward(packed, strided::STRIDE_2, &weights, call, out);
         };
         // Odd sizes and one-pixel outputs; several images; blocks of 6 and 4 channels, the
         // last padded; small maps with rows of tiles end to end; a row wider than a task
@@ -1956,7 +1946,7 @@ mod tests {
         }
         let plan = |cin, cout, h: usize, w: usize| {
             let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
-            strided::tasks(1, th, tw, cin, cout, 2)
+            strided::tasks(1, (th, tw), strided::POINTS, cin, cout, 2)
         };
         // The wide row above: four pieces of 72 tiles (258 in all), four passes of 40.
         let wide = plan(160, 32, 10, 1030);
@@ -1998,7 +1988,7 @@ mod tests {
             (24, 24, 3, 2, 1, 64, 64, Kernel::Direct),
             (32, 64, 3, 2, 1, 80, 80, Kernel::Strided),
             (64, 96, 3, 2, 2, 40, 40, Kernel::Channels),
-            (32, 32, 3, 1, 1, 24, 24, Kernel::Winograd),
+            (32, 32, 3, 1, 1, 24, 24, Kernel::Winograd4),
             (64, 96, 1, 2, 1, 40, 40, Kernel::Sampled),
             (32, 48, 1, 1, 1, 16, 16, Kernel::Direct),
         ] {
@@ -2047,18 +2037,18 @@ mod tests {
     }
 
     #[test]
-    fn winograd_tasks_take_rows_of_tiles_end_to_end_where_it_saves_rounds() {
+    fn tasks_take_rows_of_tiles_end_to_end_where_it_saves_rounds() {
         // (images, tile rows, tiles per row, channels, threads) → rows per task.
         let rows = |images, th, tw, channels: usize, threads| {
             let column_bytes = 16 * channels * std::mem::size_of::<f32>();
-            winograd::rows_per_task(images, th, tw, column_bytes, winograd::TASK_BYTES, threads)
+            winograd::rows_per_task(images, th, tw, column_bytes, 1 << 20, threads)
         };
         assert_eq!(rows(1, 20, 20, 64 + 64, 2), 2);
         assert_eq!(rows(1, 10, 10, 96 + 96, 2), 5);
         // Rows of whole vectors: one row a task already wastes nothing.
         assert_eq!(rows(1, 40, 40, 32 + 32, 2), 1);
         assert_eq!(rows(1, 128, 128, 128 + 128, 2), 1);
-        // A task's buffers stay within TASK_BYTES (1 MiB): 2 048 channels allow one row only.
+        // A task's buffers stay within the budget (1 MiB): 2 048 channels allow one row only.
         assert_eq!(rows(1, 10, 10, 2048, 2), 1);
     }
 

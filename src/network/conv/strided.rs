@@ -25,6 +25,11 @@
 //! column phases modulo 4: the five columns of tile `tx` are then `P0[tx], P1[tx], P2[tx],
 //! P3[tx], P0[tx + 1]`, so eight neighbouring tiles are five contiguous loads per row.
 //!
+//! The tiling is shared with [`super::winograd4`]'s F(4×4, 3×3) for the stride-1 layers, whose
+//! tile also reads four padded columns and rows and shares two more with the next (the six
+//! columns of tile `tx` are `P0[tx] … P3[tx], P0[tx + 1], P1[tx + 1]`): a [`Scheme`] says how
+//! many points a tile has and how its input and output are transformed.
+//!
 //! AVX2 + FMA only; elsewhere the direct kernel runs these layers.
 
 use std::cell::RefCell;
@@ -41,11 +46,35 @@ use super::{plane_len, whole_vectors, Call, ConvShape, Epilogue, PackedConv, Syn
 /// Transform points per tile (5 × 5).
 pub(super) const POINTS: usize = 25;
 
-/// Transformed weights `U_ξ = (G g Gᵀ)_ξ`, laid out as [`point_weights`] says.
+/// Transformed weights `U_ξ = (G g Gᵀ)_ξ` of a [`Scheme`], laid out as [`point_weights`] says.
 #[derive(Debug)]
-pub(super) struct StridedWeights {
+pub(super) struct MinimalWeights {
     u: Vec<f32>,
 }
+
+/// A minimal filtering algorithm on this module's tiles: each tile's input is four laid-out
+/// columns (of every phase) and four laid-out rows wide, and `shared` more of each that it
+/// shares with the next tile; its `points` (n × n) products become `out` × `out` outputs.
+#[derive(Clone, Copy)]
+pub(super) struct Scheme {
+    pub points: usize,
+    pub out: usize,
+    pub shared: usize,
+    /// `V = Bᵀ d B` of one input channel's tile row (as [`input_transform`]).
+    pub input: unsafe fn(*const f32, usize, usize, usize, *mut f32),
+    /// `Y = Aᵀ M A` of one tile row with the epilogue (as [`output_transform`]).
+    #[allow(clippy::type_complexity)]
+    pub output: unsafe fn(*const f32, usize, usize, usize, usize, usize, usize, Epilogue),
+}
+
+/// This module's own scheme: 3×3 stride 2 on even and odd samples, 2 × 2 outputs a tile.
+pub(super) const STRIDE_2: Scheme = Scheme {
+    points: POINTS,
+    out: 2,
+    shared: 1,
+    input: input_transform,
+    output: output_transform,
+};
 
 /// Whether this module runs `shape` on this CPU: 3×3 stride-2 layers with padding 1 and
 /// enough channels that the products outweigh the transforms (which cost per input and per
@@ -81,25 +110,33 @@ fn gt(g: [f32; 3]) -> [f32; 5] {
     [g[0], g[0] + g[2], g[2], g[1], g[1]]
 }
 
-impl StridedWeights {
-    /// The weights of `packed`, from the direct kernel's blocks.
+impl MinimalWeights {
+    /// The weights of `packed` (from the direct kernel's blocks) for [`STRIDE_2`].
     pub(super) fn new(packed: &PackedConv) -> Self {
+        Self::transformed(packed, gt)
+    }
+
+    /// The weights of `packed` as `U = (G g) Gᵀ`, where `gt` is `G` times one 3-tap filter.
+    pub(super) fn transformed<const N: usize>(
+        packed: &PackedConv,
+        gt: fn([f32; 3]) -> [f32; N],
+    ) -> Self {
         let shape = packed.shape;
         let (cin, cout, blocks) = (shape.cin, shape.cout, &packed.blocks[..]);
         let coutp = padded_channels(blocks);
-        let mut u = vec![0.0; POINTS * coutp * cin];
+        let mut u = vec![0.0; N * N * coutp * cin];
         for &(c0, width) in blocks {
             let block = &packed.weights[c0 * cin * 9..][..width * cin * 9];
             for co in c0..(c0 + width).min(cout) {
                 for ci in 0..cin {
                     let g = |t: usize| block[(ci * 9 + t) * width + co - c0];
-                    // G g (5 × 3), column by column, then (G g) Gᵀ row by row.
-                    let cols: Vec<[f32; 5]> =
+                    // G g (N × 3), column by column, then (G g) Gᵀ row by row.
+                    let cols: Vec<[f32; N]> =
                         (0..3).map(|c| gt([g(c), g(3 + c), g(6 + c)])).collect();
-                    for i in 0..5 {
+                    for i in 0..N {
                         let row = gt([cols[0][i], cols[1][i], cols[2][i]]);
                         for (j, v) in row.into_iter().enumerate() {
-                            u[point_weights(i * 5 + j, coutp, cin, blocks, co, ci)] = v;
+                            u[point_weights(i * N + j, coutp, cin, blocks, co, ci)] = v;
                         }
                     }
                 }
@@ -160,17 +197,17 @@ pub(super) struct Tasks {
     pub pass: usize,
 }
 
-/// The tasks for `images` images of `th` rows of `tw` tiles, with `cin` input and `coutp`
-/// (padded) output channels, on `threads` threads.
+/// The tasks for `images` images of `th` rows of `tw` tiles of `points` products, with `cin`
+/// input and `coutp` (padded) output channels, on `threads` threads.
 pub(super) fn tasks(
     images: usize,
-    th: usize,
-    tw: usize,
+    (th, tw): (usize, usize),
+    points: usize,
     cin: usize,
     coutp: usize,
     threads: usize,
 ) -> Tasks {
-    let bytes = |channels: usize| POINTS * channels * std::mem::size_of::<f32>();
+    let bytes = |channels: usize| points * channels * std::mem::size_of::<f32>();
     // At least a register tile's 16 columns: 128 → 256 at 128² ran 0.85× the time with 16
     // columns a task as with the 8 that PRODUCT_BYTES alone allows (each weight loaded for
     // one vector of products instead of two).
@@ -191,8 +228,15 @@ pub(super) fn tasks(
     }
 }
 
-/// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w); `covers(shape)` holds.
-pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call, dst: SyncPtr) {
+/// `out = relu?(conv(x) + bias + residual?)` for `n` images (cin, h, w), by `scheme`, which
+/// covers the layer (for [`STRIDE_2`]: `covers(shape)` holds).
+pub(super) fn forward(
+    packed: &PackedConv,
+    scheme: Scheme,
+    weights: &MinimalWeights,
+    call: Call,
+    dst: SyncPtr,
+) {
     let Call {
         n,
         h,
@@ -204,10 +248,18 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
     let shape = packed.shape;
     let (cin, cout) = (shape.cin, shape.cout);
     let (ho, wo) = shape.out_hw(h, w).expect("checked by the caller");
-    let (th, tw) = (ho.div_ceil(2), wo.div_ceil(2));
+    let points = scheme.points;
+    let (th, tw) = (ho.div_ceil(scheme.out), wo.div_ceil(scheme.out));
     let blocks = &packed.blocks;
     let coutp = padded_channels(blocks);
-    let plan = tasks(n, th, tw, cin, coutp, rayon::current_num_threads());
+    let plan = tasks(
+        n,
+        (th, tw),
+        points,
+        cin,
+        coutp,
+        rayon::current_num_threads(),
+    );
     // Columns of a task's buffers: its rows of tiles end to end, each transformed in whole
     // vectors (whose padding the next row overwrites), and the last row's padding.
     let stride = stride(plan.rows, plan.columns);
@@ -229,9 +281,9 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
             // multiple of 4 KiB apart, the output transform's 25 loads of a tile shared one L1
             // set: 64 → 128 at 256² ran 1.2× faster apart).
             let m_stride = plane_len(coutp * stride);
-            v.resize(POINTS * plane_len(plan.pass * stride), 0.0);
-            m.resize(POINTS * m_stride, 0.0);
-            lay.resize((4 * mine + 1) * 4 * cp, 0.0);
+            v.resize(points * plane_len(plan.pass * stride), 0.0);
+            m.resize(points * m_stride, 0.0);
+            lay.resize((4 * mine + scheme.shared) * 4 * cp, 0.0);
             for c0 in (0..cin).step_by(plan.pass) {
                 let pass = c0..(c0 + plan.pass).min(cin);
                 let xi_stride = plane_len(pass.len() * stride);
@@ -242,7 +294,7 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                             plane(ci + PREFETCH),
                             h,
                             w,
-                            4 * ty0..4 * (ty0 + mine) + 1,
+                            4 * ty0..4 * (ty0 + mine) + scheme.shared,
                             tx0,
                             cp,
                         );
@@ -250,11 +302,12 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                     lay_out(plane(ci), (h, w), 4 * ty0, tx0, cp, lay, row);
                     // In order: each row overwrites the padding of the one before.
                     for r in 0..mine {
-                        // SAFETY: lay holds rows 4r .. 4r + 4 of 4 phases of cp columns, cp
-                        // ≥ whole_vectors(width) + 1; v holds 25 × pass × stride floats, and
-                        // row r's columns r·width .. r·width + whole_vectors(width) ≤ stride.
+                        // SAFETY: lay holds rows 4r .. 4r + 3 + shared of 4 phases of cp
+                        // columns, cp ≥ whole_vectors(width) + 1; v holds points × pass ×
+                        // stride floats, and row r's columns r·width .. r·width +
+                        // whole_vectors(width) ≤ stride.
                         unsafe {
-                            input_transform(
+                            (scheme.input)(
                                 lay.as_ptr().add(4 * r * 4 * cp),
                                 cp,
                                 whole_vectors(width),
@@ -264,16 +317,16 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                         }
                     }
                 }
-                for xi in 0..POINTS {
+                for xi in 0..points {
                     let u = PointWeights {
                         // SAFETY: point ξ's coutp × cin weights.
                         u: unsafe { weights.u.as_ptr().add(xi * coutp * cin) },
                         cin,
                         blocks,
                     };
-                    // SAFETY: v holds the pass's 25 × pass × stride floats, m 25 × coutp ×
-                    // stride; columns ≤ stride is a multiple of 8. The first pass stores, the
-                    // others add.
+                    // SAFETY: v holds the pass's points × pass × stride floats, m points ×
+                    // coutp × stride; columns ≤ stride is a multiple of 8. The first pass
+                    // stores, the others add.
                     unsafe {
                         products(
                             u,
@@ -288,14 +341,14 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
                 }
             }
             // SAFETY: image img's output (and residual) planes; this task writes only
-            // output rows 2·ty0 .. 2·(ty0 + mine), columns 2·tx0 .. 2·(tx0 + width).
+            // output rows out·ty0 .. out·(ty0 + mine), columns out·tx0 .. out·(tx0 + width).
             let e =
                 unsafe { Epilogue::image(dst, residual, img, (cout, ho, wo), &packed.bias, relu) };
             for r in 0..mine {
                 // SAFETY: row r's products are columns r·width .. of every ξ's block of m,
                 // whole vectors of them within stride; the epilogue covers the image.
                 unsafe {
-                    output_transform(
+                    (scheme.output)(
                         m.as_ptr().add(r * width),
                         m_stride,
                         stride,
@@ -314,8 +367,8 @@ pub(super) fn forward(packed: &PackedConv, weights: &StridedWeights, call: Call,
 /// Padded rows `row0 .. row0 + rows` of one input channel `src` (h × w) into `lay` (`rows`
 /// rows of 4 phases of `cp` columns, cp − 1 a multiple of 8): column j of phase q holds padded
 /// column 4·(tx0 + j) + q, input column 4·(tx0 + j) + q − 1, zero outside the input, for j <
-/// cp − 1, and of the last column only phase 0 (the fifth column of the tile before it; the
-/// other phases' are left as they were). Each row is first copied into `padded` with its zeros
+/// cp − 1, and of the last column only phases 0 and 1 (the fifth and sixth columns of the tile
+/// before it; the other phases' are left as they were). Each row is first copied into `padded` with its zeros
 /// around it, so that every eight tiles' columns are one 4 × 8 transpose (the columns past a
 /// row's ends had gone one value at a time: on `default`'s 80² map, 17 of a phase's 25).
 fn lay_out(
@@ -329,8 +382,8 @@ fn lay_out(
 ) {
     let tp = cp - 1;
     debug_assert_eq!(tp % LANES, 0);
-    // Padded columns c0 .. c0 + 4·tp + 1; input column ix lands at ix + 1 − c0.
-    let len = 4 * tp + 1;
+    // Padded columns c0 .. c0 + 4·tp + 2; input column ix lands at ix + 1 − c0.
+    let len = 4 * tp + 2;
     padded.resize(len, 0.0);
     let c0 = 4 * tx0;
     let first = c0.saturating_sub(1); // first input column in reach
@@ -353,6 +406,7 @@ fn lay_out(
         let (p1, rest) = rest.split_at_mut(cp);
         let (p2, p3) = rest.split_at_mut(cp);
         p0[tp] = padded[4 * tp];
+        p1[tp] = padded[4 * tp + 1];
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: padded holds 4·tp floats and more, each phase tp, a multiple of 8.
