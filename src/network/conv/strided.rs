@@ -580,13 +580,13 @@ unsafe fn output_transform(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn input_transform(_: *const f32, _: usize, _: usize, _: usize, _: *mut f32) {
+pub(super) unsafe fn input_transform(_: *const f32, _: usize, _: usize, _: usize, _: *mut f32) {
     unreachable!("covers() is false off x86_64")
 }
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn output_transform(
+pub(super) unsafe fn output_transform(
     _: *const f32,
     _: usize,
     _: usize,

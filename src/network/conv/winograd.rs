@@ -200,12 +200,29 @@ pub(super) unsafe fn store_pairs(
         _mm256_permute2f128_ps(lo, hi, 0x20),
         _mm256_permute2f128_ps(lo, hi, 0x31),
     ];
-    for (k, out) in halves.into_iter().enumerate() {
+    store_run(&halves, e, at, valid);
+}
+
+/// Vectors of consecutive pixels stored through the epilogue from `at`: the first `valid` (≥ 1)
+/// of their 8·len pixels.
+///
+/// # Safety
+/// The epilogue's pointers must hold `valid` floats from `at`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(super) unsafe fn store_run(
+    vectors: &[std::arch::x86_64::__m256],
+    e: &Epilogue,
+    at: usize,
+    valid: usize,
+) {
+    for (k, &v) in vectors.iter().enumerate() {
         let first = k * LANES;
         if first >= valid {
             break;
         }
-        finish8(out, e, at + first, (valid - first).min(LANES));
+        finish8(v, e, at + first, (valid - first).min(LANES));
     }
 }
 

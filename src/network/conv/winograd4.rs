@@ -18,9 +18,12 @@
 //! AVX2 + FMA only; elsewhere the direct kernel runs these layers.
 
 use super::strided::Scheme;
+// Off x86_64 `covers` is false, and the scheme holds the stride-2 kernel's stubs.
+#[cfg(not(target_arch = "x86_64"))]
+use super::strided::{input_transform, output_transform};
+use super::ConvShape;
 #[cfg(target_arch = "x86_64")]
-use super::{finish8, LANES};
-use super::{ConvShape, Epilogue};
+use super::{winograd::store_run, Epilogue, LANES};
 
 /// Whether this module runs `shape` on this CPU.
 pub(super) fn covers(shape: &ConvShape) -> bool {
@@ -195,31 +198,5 @@ unsafe fn store_quads(q: [std::arch::x86_64::__m256; 4], e: &Epilogue, at: usize
         _mm256_permute2f128_ps(u0, u1, 0x31),
         _mm256_permute2f128_ps(u2, u3, 0x31),
     ];
-    for (k, o) in out.into_iter().enumerate() {
-        let first = k * LANES;
-        if first >= valid {
-            break;
-        }
-        finish8(o, e, at + first, (valid - first).min(LANES));
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn input_transform(_: *const f32, _: usize, _: usize, _: usize, _: *mut f32) {
-    unreachable!("covers() is false off x86_64")
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn output_transform(
-    _: *const f32,
-    _: usize,
-    _: usize,
-    _: usize,
-    _: usize,
-    _: usize,
-    _: usize,
-    _: Epilogue,
-) {
-    unreachable!("covers() is false off x86_64")
+    store_run(&out, e, at, valid);
 }
