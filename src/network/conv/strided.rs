@@ -368,9 +368,10 @@ pub(super) fn forward(
 /// rows of 4 phases of `cp` columns, cp − 1 a multiple of 8): column j of phase q holds padded
 /// column 4·(tx0 + j) + q, input column 4·(tx0 + j) + q − 1, zero outside the input, for j <
 /// cp − 1, and of the last column only phases 0 and 1 (the fifth and sixth columns of the tile
-/// before it; the other phases' are left as they were). Each row is first copied into `padded` with its zeros
-/// around it, so that every eight tiles' columns are one 4 × 8 transpose (the columns past a
-/// row's ends had gone one value at a time: on `default`'s 80² map, 17 of a phase's 25).
+/// before it; the other phases' are left as they were). Each row is first copied into `padded`
+/// with its zeros around it, so that every eight tiles' columns are one 4 × 8 transpose (the
+/// columns past a row's ends had gone one value at a time: on `default`'s 80² map, 17 of a
+/// phase's 25).
 fn lay_out(
     src: &[f32],
     (h, w): (usize, usize),
