@@ -384,10 +384,23 @@ impl Dbscan {
         &self.sorted[pos * stride..(pos + 1) * stride]
     }
 
+    /// Whether [`Self::near8`] tests eight distances at once: for points of 16 floats (eq. (2)'s
+    /// 3 + 8, padded) where the CPU has AVX2. Elsewhere (as on 3D points, where most points
+    /// of a neighbour cell lie within eps) the union and border steps test a point's cheap
+    /// conditions before its distance, one point at a time.
+    #[inline]
+    fn in_lanes(&self, dim: usize) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if padded(dim) == 16 && std::arch::is_x86_feature_detected!("avx2") {
+            return true;
+        }
+        false
+    }
+
     /// Which of the points at sorted positions `j..end`, up to 8 of them, lie within eps of `p`
-    /// (padded), as bits from j's; and how many were looked at. Eight 16-float points at a
-    /// time in AVX2 registers where the CPU has it, fewer as eight with the rest masked off
-    /// (cells hold 12 points on average: their last few went one at a time).
+    /// (padded), as bits from j's; and how many were looked at. Eight at a time where
+    /// [`Self::in_lanes`], fewer as eight with the rest masked off (cells hold 12 points on
+    /// average: their last few went one at a time).
     #[inline]
     fn near8(&self, p: &[f32], dim: usize, j: usize, end: usize, eps2: f32) -> (u32, usize) {
         let len = (end - j).min(8);
@@ -631,6 +644,30 @@ impl Dbscan {
         // A root seen for i: neighbours already under it need no distance. (It may stop being a
         // root as other threads link; then the test only fails to skip.)
         let mut root = self.find(i as u32);
+        // A core neighbour not seen under the root: hung under it, or its component joined
+        // (and with `first`, true: stop there).
+        let skip = |j: usize, root: u32| {
+            !self.core[j].load(Relaxed) || self.parent[j].load(Relaxed) == root
+        };
+        let join = |j: usize, root: &mut u32| {
+            if self.find(j as u32) == *root {
+                // Hang j straight under the root (an ancestor of j is always a valid parent),
+                // so the next look at it is one load.
+                self.parent[j].store(*root, Relaxed);
+                return false;
+            }
+            self.union(i as u32, j as u32);
+            *root = self.find(i as u32);
+            first
+        };
+        if !self.in_lanes(dim) {
+            for j in b {
+                if !skip(j, root) && sq_dist(p, self.point(dim, j)) <= eps2 && join(j, &mut root) {
+                    return true;
+                }
+            }
+            return false;
+        }
         // The distances first, eight at a time: on eq. (2)'s features 98 % of the points of a
         // neighbour cell lie farther than eps.
         let mut start = b.start;
@@ -639,19 +676,8 @@ impl Dbscan {
             while near != 0 {
                 let j = start + near.trailing_zeros() as usize;
                 near &= near - 1;
-                if !self.core[j].load(Relaxed) || self.parent[j].load(Relaxed) == root {
-                    continue;
-                }
-                if self.find(j as u32) == root {
-                    // Hang j straight under the root (an ancestor of j is always a valid
-                    // parent), so the next look at it is one load.
-                    self.parent[j].store(root, Relaxed);
-                } else {
-                    self.union(i as u32, j as u32);
-                    if first {
-                        return true;
-                    }
-                    root = self.find(i as u32);
+                if !skip(j, root) && join(j, &mut root) {
+                    return true;
                 }
             }
             start += len;
@@ -840,6 +866,17 @@ impl Dbscan {
             }
             let bx = self.cell_boxes[c * 2 * stride..(c + 1) * 2 * stride].split_at(stride);
             if box_gap2((p, p), bx) > eps2 {
+                continue;
+            }
+            if !self.in_lanes(dim) {
+                for j in self.points_of(c) {
+                    if self.core[j].load(Relaxed) {
+                        let l = self.sorted_labels[j].load(Relaxed);
+                        if l < best && sq_dist(p, self.point(dim, j)) <= eps2 {
+                            best = l;
+                        }
+                    }
+                }
                 continue;
             }
             let points = self.points_of(c);
