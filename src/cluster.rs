@@ -89,8 +89,8 @@ fn box_gap2_lanes(a: (&[f32], &[f32]), b: (&[f32], &[f32])) -> f32 {
 
 /// [`box_gap2`] of 16-float boxes in AVX2 registers: the same floats (`_mm256_max_ps` is
 /// [`max`], the squares of both halves added per lane, then [`tree_sum`]). Eq. (2)'s boxes
-/// are 3 + 8 floats padded to 16; one at a time, the union and border steps' 100k a frame
-/// took 0.7 ms on the two threads together.
+/// are 3 + 8 floats padded to 16; lane by lane, the union and border steps' box gaps took
+/// 0.76 ms of the two threads' time a bench frame (perf's samples).
 ///
 /// # Safety
 /// The CPU has AVX2; each slice holds 16 floats.
@@ -391,10 +391,12 @@ impl Dbscan {
     #[inline]
     fn in_lanes(&self, dim: usize) -> bool {
         #[cfg(target_arch = "x86_64")]
-        if padded(dim) == 16 && std::arch::is_x86_feature_detected!("avx2") {
-            return true;
+        return padded(dim) == 16 && std::arch::is_x86_feature_detected!("avx2");
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = dim;
+            false
         }
-        false
     }
 
     /// Which of the points at sorted positions `j..end`, up to 8 of them, lie within eps of `p`
@@ -405,10 +407,7 @@ impl Dbscan {
     fn near8(&self, p: &[f32], dim: usize, j: usize, end: usize, eps2: f32) -> (u32, usize) {
         let len = (end - j).min(8);
         #[cfg(target_arch = "x86_64")]
-        if padded(dim) == 16
-            && (j + 8) * 16 <= self.sorted.len()
-            && std::arch::is_x86_feature_detected!("avx2")
-        {
+        if self.in_lanes(dim) && (j + 8) * 16 <= self.sorted.len() {
             // SAFETY: AVX2 is there; p and the 8 points from j on are 16-float rows of the
             // sorted copy.
             let near = unsafe { near_16x8(p, &self.sorted[j * 16..(j + 8) * 16], eps2) };
@@ -421,11 +420,38 @@ impl Dbscan {
         (near, len)
     }
 
+    /// Call `visit` with each sorted position in `points` whose point lies within eps of `p`
+    /// (padded), in order, the distances eight at a time ([`Self::near8`]), until it returns
+    /// true; returns whether it did.
+    #[inline]
+    fn each_near(
+        &self,
+        p: &[f32],
+        dim: usize,
+        points: std::ops::Range<usize>,
+        eps2: f32,
+        mut visit: impl FnMut(usize) -> bool,
+    ) -> bool {
+        let mut start = points.start;
+        while start < points.end {
+            let (mut near, len) = self.near8(p, dim, start, points.end, eps2);
+            while near != 0 {
+                let j = start + near.trailing_zeros() as usize;
+                near &= near - 1;
+                if visit(j) {
+                    return true;
+                }
+            }
+            start += len;
+        }
+        false
+    }
+
     fn mark_cores(&self, dim: usize, eps2: f32, min_points: usize) {
         // Blocks of 8 neighbours 16 floats each (up to 16 dimensions: eq. (2)'s 3 + 8) are
         // counted 8 at a time in AVX2 registers where the CPU has it.
         #[cfg(target_arch = "x86_64")]
-        let eight = padded(dim) == 16 && std::arch::is_x86_feature_detected!("avx2");
+        let eight = self.in_lanes(dim);
         (0..self.runs.len()).into_par_iter().for_each(|ci| {
             let (points, runs) = self.cell(ci);
             for i in points {
@@ -670,19 +696,7 @@ impl Dbscan {
         }
         // The distances first, eight at a time: on eq. (2)'s features 98 % of the points of a
         // neighbour cell lie farther than eps.
-        let mut start = b.start;
-        while start < b.end {
-            let (mut near, len) = self.near8(p, dim, start, b.end, eps2);
-            while near != 0 {
-                let j = start + near.trailing_zeros() as usize;
-                near &= near - 1;
-                if !skip(j, root) && join(j, &mut root) {
-                    return true;
-                }
-            }
-            start += len;
-        }
-        false
+        self.each_near(p, dim, b, eps2, |j| !skip(j, root) && join(j, &mut root))
     }
 
     /// Label the core points: components numbered by their lowest original index.
@@ -879,19 +893,12 @@ impl Dbscan {
                 }
                 continue;
             }
-            let points = self.points_of(c);
-            let mut start = points.start;
-            while start < points.end {
-                let (mut near, len) = self.near8(p, dim, start, points.end, eps2);
-                while near != 0 {
-                    let j = start + near.trailing_zeros() as usize;
-                    near &= near - 1;
-                    if self.core[j].load(Relaxed) {
-                        best = best.min(self.sorted_labels[j].load(Relaxed));
-                    }
+            self.each_near(p, dim, self.points_of(c), eps2, |j| {
+                if self.core[j].load(Relaxed) {
+                    best = best.min(self.sorted_labels[j].load(Relaxed));
                 }
-                start += len;
-            }
+                false
+            });
         }
         if best == i32::MAX {
             NOISE
