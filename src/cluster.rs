@@ -58,11 +58,10 @@ fn padded(dim: usize) -> usize {
 /// Squared distance between two boxes (lo, hi) of padded points: 0 where they overlap, and
 /// never more than the distance of any point of one to any point of the other.
 fn box_gap2(a: (&[f32], &[f32]), b: (&[f32], &[f32])) -> f32 {
+    // (The boxes of one sort are all as wide: box_gap2_16 checks the other three.)
     #[cfg(target_arch = "x86_64")]
-    if [a.0, a.1, b.0, b.1].iter().all(|s| s.len() == 16)
-        && std::arch::is_x86_feature_detected!("avx2")
-    {
-        // SAFETY: AVX2 is there; each side is 16 floats.
+    if a.0.len() == 16 && std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is there; each side is 16 floats (asserted there).
         return unsafe { box_gap2_16(a, b) };
     }
     box_gap2_lanes(a, b)
