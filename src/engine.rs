@@ -479,25 +479,39 @@ impl Session {
             grid,
             marks: &fr.ground_marks,
         });
-        associate(
-            &fr.pts,
-            &fr.emb,
-            f,
-            &things,
-            &stuff_protos,
-            raw.unknown,
-            inf.k_nearest,
-            check.as_ref(),
-            &mut fr.assoc,
+        // The ground removal's floor (for step 5) needs only the region's points: measured
+        // beside the association, it fills the moments the association leaves a thread idle
+        // (the serial steps of its look-up and of the ground gate). Frame by frame in turn
+        // over 60 bench frames, in one process, twice: the association and the floor took
+        // 3.92 and 4.00 ms against 4.15 and 4.28 one after the other, and decode, association
+        // and cluster stages together 13.53 and 13.73 against 13.71 and 14.07.
+        let (pts, emb) = (&fr.pts, &fr.emb);
+        let (assoc, floor) = (&mut fr.assoc, &mut fr.floor);
+        rayon::join(
+            || {
+                associate(
+                    pts,
+                    emb,
+                    f,
+                    &things,
+                    &stuff_protos,
+                    raw.unknown,
+                    inf.k_nearest,
+                    check.as_ref(),
+                    assoc,
+                )
+            },
+            || {
+                if inf.ground_removal.is_some() {
+                    floor.measure(&grid, pts);
+                }
+            },
         );
         let t_assoc = Instant::now();
 
         // 5. Open-set: DBSCAN of the unknown points over eq. (2), then the result.
         // The unknown points, found in chunks on the pool as the region's points were; with
         // the ground removal, those close above the ground in a list of their own.
-        if inf.ground_removal.is_some() {
-            fr.floor.measure(&grid, &fr.pts);
-        }
         let n = fr.pts.len();
         fr.scan[0].resize(n, 0);
         fr.scan[1].resize(n, 0);

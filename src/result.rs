@@ -39,7 +39,8 @@ pub struct Timings {
     pub network_ms: f64,
     /// Anchors, NMS, prototypes and point embeddings.
     pub decode_ms: f64,
-    /// Closed-set association of points to prototypes.
+    /// Closed-set association of points to prototypes (with the ground removal's floor,
+    /// measured beside it).
     pub associate_ms: f64,
     /// DBSCAN of the unknown points, the instance list and the fragment absorption.
     pub cluster_ms: f64,
