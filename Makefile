@@ -6,6 +6,9 @@ PREFIX ?= /usr/local
 LIBDIR ?= $(PREFIX)/lib
 INCLUDEDIR ?= $(PREFIX)/include
 CARGO ?= cargo
+# Where cargo builds: target/ unless CARGO_TARGET_DIR or a cargo config says otherwise.
+TARGET_DIR ?= $(shell bash scripts/target-dir.sh)
+RELEASE := $(TARGET_DIR)/release
 
 VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' Cargo.toml | head -n 1)
 MAJOR := $(word 1,$(subst ., ,$(VERSION)))
@@ -22,10 +25,10 @@ build:
 
 install: build
 	install -d $(DESTDIR)$(LIBDIR)/pkgconfig $(DESTDIR)$(LIBDIR)/cmake/osis $(DESTDIR)$(INCLUDEDIR)
-	install -m 755 target/release/libosis.so $(DESTDIR)$(LIBDIR)/libosis.so.$(VERSION)
+	install -m 755 $(RELEASE)/libosis.so $(DESTDIR)$(LIBDIR)/libosis.so.$(VERSION)
 	ln -sf libosis.so.$(VERSION) $(DESTDIR)$(LIBDIR)/$(SONAME)
 	ln -sf $(SONAME) $(DESTDIR)$(LIBDIR)/libosis.so
-	install -m 644 target/release/libosis.a $(DESTDIR)$(LIBDIR)/libosis.a
+	install -m 644 $(RELEASE)/libosis.a $(DESTDIR)$(LIBDIR)/libosis.a
 	install -m 644 include/osis.h $(DESTDIR)$(INCLUDEDIR)/osis.h
 	install -m 644 bindings/cpp/osis.hpp $(DESTDIR)$(INCLUDEDIR)/osis.hpp
 	sed -e 's|@PREFIX@|$(PREFIX)|g' -e 's|@LIBDIR@|$(LIBDIR)|g' -e 's|@INCLUDEDIR@|$(INCLUDEDIR)|g' \

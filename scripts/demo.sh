@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 
 command -v cargo >/dev/null || { echo "demo: needs the Rust toolchain (cargo)" >&2; exit 1; }
 cargo build --release -p osis-cli
-osis=target/release/osis
+osis=$(bash scripts/target-dir.sh)/release/osis
 
 data=${OSIS_DATA:-../shared/data/real}
 out=target/demo

@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 weights=${1:-models/osis-default.safetensors}
 work=${2:-target/results}
 cargo build --release -p osis-cli >/dev/null
-osis=target/release/osis
+osis=$(bash scripts/target-dir.sh)/release/osis
 range=40   # the default model covers ±40 m: points beyond are void for every method
 mkdir -p "$work"
 for split in test rare; do

@@ -26,7 +26,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
-OSIS = ROOT / "target" / "release" / "osis"
+# The release build of `osis`, wherever cargo builds (CARGO_TARGET_DIR or a cargo config).
+TARGET = subprocess.run(["bash", str(ROOT / "scripts" / "target-dir.sh")], check=True, capture_output=True, text=True)
+OSIS = Path(TARGET.stdout.strip()) / "release" / "osis"
 BN_EPS = 1e-5
 
 

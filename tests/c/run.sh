@@ -4,7 +4,7 @@
 # -Wall -Wextra -Wpedantic -Werror and run plainly, under AddressSanitizer + UBSan and under
 # Valgrind; consumers built through pkg-config and through CMake (shared and static); the
 # Python binding's pytest suite; Sim4D splits read back by numpy; `osis eval` checked against an
-# independent numpy evaluator. Needs target/release/osis (cargo build --release).
+# independent numpy evaluator. Needs the release build of `osis` (cargo build --release).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 root=$PWD
@@ -14,7 +14,7 @@ prefix=$work/prefix
 real=${OSIS_DATA:-$root/../shared/data/real}
 kitti=$real/kitti_000008.bin
 nus=$real/nuscenes_lidar_top_1532402927647951.pcd.bin
-osis=$root/target/release/osis
+osis=$(bash scripts/target-dir.sh)/release/osis
 passed=0
 failed=0
 ok() { echo "  ok: $*"; passed=$((passed + 1)); }

@@ -7,8 +7,8 @@
     result = engine.segment()
     result.class_ids, result.instance_ids, result.instances, result.timings
 
-The shared library is found through $OSIS_LIBRARY, then the repository's target/release, then
-the system's library path.
+The shared library is found through $OSIS_LIBRARY, then $CARGO_TARGET_DIR/release (an absolute
+CARGO_TARGET_DIR), then the repository's target/release, then the system's library path.
 """
 
 import ctypes
@@ -27,6 +27,11 @@ def _find_library():
     env = os.environ.get("OSIS_LIBRARY")
     if env:
         return env
+    target = os.environ.get("CARGO_TARGET_DIR")
+    if target and os.path.isabs(target):
+        cand = Path(target) / "release" / "libosis.so"
+        if cand.exists():
+            return str(cand)
     here = Path(__file__).resolve()
     for parent in here.parents:
         cand = parent / "target" / "release" / "libosis.so"
