@@ -27,7 +27,7 @@
 //!
 //! (The first version ran one kiddo radius query per point and stored every neighbourhood; on
 //! 11-dimensional features a k-d tree splits each axis about once, and the grid was several times
-//! faster on the same data: see the performance notes in the README.)
+//! faster on the same data when 85d802b replaced it.)
 
 use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU32, Ordering::Relaxed};
 
