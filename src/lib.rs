@@ -48,6 +48,7 @@ mod lanes;
 pub mod network;
 
 pub mod decode;
+mod hwc;
 
 pub mod associate;
 pub mod ground;

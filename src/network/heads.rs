@@ -159,10 +159,15 @@ impl EmbeddingHead {
     }
 
     /// Inference on borrowed buffers: the point, thing and stuff branches of `features` into
-    /// `ws.point`, `ws.thing` and `ws.stuff` (N × S × (F+1)), and U into `ws.unknown`.
+    /// `ws.point` (in the layout `ws.point_hwc` asks for), `ws.thing` and `ws.stuff`
+    /// (N × S × (F+1)), and U into `ws.unknown`.
     pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
         let (src, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
-        self.point.run(src, d, None, None, &mut ws.point)?;
+        if ws.point_hwc {
+            self.point.run_hwc(src, d, &mut ws.point)?;
+        } else {
+            self.point.run(src, d, None, None, &mut ws.point)?;
+        }
         self.thing.run(src, d, None, None, &mut ws.thing)?;
         // Stuff: global average pool of the features (summed in f64: a plane of the paper
         // preset has 65,536 values), then the linear map (y = W·x + b).

@@ -41,8 +41,12 @@ pub struct Workspace {
     head: [Vec<f32>; 2],
     /// (N, 7·things, h, w)
     pub detection: Vec<f32>,
-    /// (N, F·Z, h, w), channel `z·F + f`
+    /// (N, F·Z, h, w), channel `z·F + f`; (N, h, w, F·Z) where `point_hwc` is set
     pub point: Vec<f32>,
+    /// Whether `point` is laid out (N, h, w, F·Z), each pixel's channels contiguous, as a
+    /// caller that samples it point by point wants it (see
+    /// [`conv::FusedConv::run_into_hwc`]); off by default.
+    pub point_hwc: bool,
     /// (N, F+1, h, w)
     pub thing: Vec<f32>,
     /// (N, S, F+1)
@@ -196,6 +200,25 @@ mod tests {
             if fold {
                 assert_eq!(buffers(&ws), before, "a buffer was reallocated");
             }
+            // The point map asked for as (N, h, w, C): the same values, each pixel's together.
+            let chw = ws.point.clone();
+            ws.point_hwc = true;
+            net.run(&input, dims, hw, &mut ws).unwrap();
+            let (c, fhw) = (chw.len() / n / fd_pixels(&want), fd_pixels(&want));
+            let mut turned = vec![0.0; chw.len()];
+            for (src, dst) in chw
+                .chunks_exact(c * fhw)
+                .zip(turned.chunks_exact_mut(c * fhw))
+            {
+                crate::hwc::to_hwc_into(src, c, fhw, dst);
+            }
+            assert_eq!(ws.point, turned, "fold {fold}, n {n}");
         }
+    }
+
+    /// The pixels of a feature map of the heads.
+    fn fd_pixels(out: &NetworkOutput) -> usize {
+        let d = out.embedding.point.dims();
+        d[2] * d[3]
     }
 }

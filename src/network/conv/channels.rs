@@ -233,8 +233,10 @@ pub(super) fn forward(
         residual,
         relu,
         plane,
+        hwc,
     } = call;
     debug_assert_eq!(plane, h * w, "planes closed up by the caller");
+    debug_assert!(!hwc, "(C, h, w) output only");
     let (cin, cout, s, p) = (shape.cin, shape.cout, shape.stride, shape.pad);
     let (ho, wo) = shape.out_hw(h, w).expect("checked by the caller");
     let band = band_rows(shape, n, h, w).expect("checked by the caller");

@@ -31,6 +31,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::hwc::HWC_PIXELS;
+
 mod channels;
 mod strided;
 mod winograd;
@@ -217,6 +219,12 @@ thread_local! {
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     /// A spaced-apart input closed up for a kernel that reads planes of h·w (see [`run`]).
     static SPACED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// One piece of a (h, w, C) output, as cout rows of HWC_PIXELS, per worker (see
+    /// [`FusedConv::run_into_hwc`]).
+    static PIECE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// A (C, h, w) output that is turned into (h, w, C) after the call, where the direct
+    /// kernel does not write that layout itself.
+    static TURNED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Geometry of the prepared input of one image: `[ci][phase][row][col]`.
@@ -586,6 +594,9 @@ struct Call<'a> {
     plane: usize,
     residual: Option<&'a [f32]>,
     relu: bool,
+    /// The output laid out (n, ho, wo, cout) instead of (n, cout, ho, wo): only for a call
+    /// the direct kernel reads in place as one long row (see [`FusedConv::run_into_hwc`]).
+    hwc: bool,
 }
 
 impl<'a> Call<'a> {
@@ -616,6 +627,7 @@ pub fn forward(
         plane,
         residual,
         relu,
+        hwc: false,
     };
     let out_len = check(packed, call)?;
     if out.len() != out_len {
@@ -904,18 +916,28 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
     // splits them), whose first prepared input row is at `row_src` (laid out as `p`). The first
     // pass adds the bias and the residual, later ones add what the earlier ones stored, the last
     // applies the ReLU.
+    // The tiles store into the output itself, or with `piece` (a buffer's address and the
+    // pixel at its start) into a buffer of cout rows of HWC_PIXELS.
     let row = |img: usize,
                y: usize,
                row_src: *const f32,
                p: Prep,
                tiles: &[(usize, TileFn, TileFn)],
-               pass: std::ops::Range<usize>| {
+               pass: std::ops::Range<usize>,
+               piece: Option<(usize, usize)>| {
         let (first, last) = (pass.start == 0, pass.end == cin);
         let run = |v0: usize, tile: TileFn, (co, width): (usize, usize)| {
             let x0 = v0 * LANES;
             let at = ((img * cout + co) * ho + y) * wo + x0;
-            // SAFETY (all pointers): channels co.., row y, pixels x0.. of image img.
-            let out = unsafe { dst.get().add(at) };
+            // SAFETY (all pointers): channels co.., row y, pixels x0.. of image img, or of the
+            // piece that holds them.
+            let (out, stride) = match piece {
+                None => (unsafe { dst.get().add(at) }, ho * wo),
+                Some((buf, start)) => (
+                    unsafe { (buf as *mut f32).add(co * HWC_PIXELS + x0 - start) },
+                    HWC_PIXELS,
+                ),
+            };
             let e = Epilogue {
                 out,
                 residual: if !first {
@@ -930,7 +952,7 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
                 } else {
                     NO_BIAS.as_ptr()
                 },
-                stride: ho * wo,
+                stride,
                 channels: cout - co,
                 pixels: (wo - x0).min(NV * LANES),
                 relu: relu && last,
@@ -965,15 +987,41 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
     };
     if prep.direct {
         // Tiles per task: all of a row, or 64-pixel pieces of a flattened image.
-        let chunk = if ho == 1 { 4 } else { tiles.len() };
+        const PIECE_TILES: usize = HWC_PIXELS / (NV * LANES);
+        let chunk = if ho == 1 { PIECE_TILES } else { tiles.len() };
         let pieces = tiles.len().div_ceil(chunk);
+        assert!(
+            !call.hwc || (ho == 1 && res == 0),
+            "a (h, w, C) output only of a flattened image, without a residual"
+        );
         (0..n * ho * pieces).into_par_iter().for_each(|t| {
             let (r, c) = (t / pieces, t % pieces);
             let (img, y) = (r / ho, r % ho);
             let mine = &tiles[c * chunk..((c + 1) * chunk).min(tiles.len())];
             // SAFETY: row y of image img of the input itself.
             let row_src = unsafe { x.as_ptr().add(img * cin * h * w + y * w) };
-            row(img, y, row_src, prep, mine, 0..cin);
+            if !call.hwc {
+                row(img, y, row_src, prep, mine, 0..cin, None);
+                return;
+            }
+            // The piece's channels into a buffer in L1, then turned into the output's pixels.
+            PIECE.with(|b| {
+                let buf = &mut *b.borrow_mut();
+                buf.resize(cout * HWC_PIXELS, 0.0);
+                let start = mine[0].0 * LANES;
+                let pixels = (wo - start).min(HWC_PIXELS);
+                let at = Some((buf.as_mut_ptr() as usize, start));
+                row(img, y, row_src, prep, mine, 0..cin, at);
+                // SAFETY: pixels start.. of image img, all channels, which this task alone
+                // writes.
+                let d = unsafe {
+                    std::slice::from_raw_parts_mut(
+                        dst.get().add((img * wo + start) * cout),
+                        pixels * cout,
+                    )
+                };
+                crate::hwc::piece(buf, HWC_PIXELS, cout, d);
+            });
         });
         return;
     }
@@ -1027,7 +1075,7 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
                 for y in y0..y1 {
                     // SAFETY: prepared row (y − y0)·row_step of the band, inside the buffer.
                     let row_src = unsafe { buf.as_ptr().add((y - y0) * prep.row_step * prep.wq) };
-                    row(img, y, row_src, prep_b, &tiles, pass.clone());
+                    row(img, y, row_src, prep_b, &tiles, pass.clone(), None);
                 }
             }
         });
@@ -1297,6 +1345,7 @@ impl CustomOp2 for ConvOp {
             plane: h * w,
             residual: None,
             relu: false,
+            hwc: false,
         };
         let out = forward_new(&packed, call)?;
         Ok((CpuStorage::F32(out), Shape::from((n, shape.cout, ho, wo))))
@@ -1506,6 +1555,67 @@ impl FusedConv {
         Ok((n, shape.cout, ho, wo))
     }
 
+    /// [`Self::run_into`] without a residual, its output laid out (n, ho, wo, cout), each
+    /// pixel's channels contiguous (the returned dims are still (n, cout, ho, wo)). A 1×1
+    /// stride-1 layer the direct kernel reads in place as one long row writes it so itself,
+    /// each task's 64 pixels of every channel into a buffer in L1 and then turned into the
+    /// output's pixels; any other layer runs as usual and its output is turned after. The
+    /// `default` point map (32 → 64 channels at 80²): turned after the call, the turn took
+    /// 0.376 ms of a frame on this 2-core Zen (the median of 180 frames).
+    pub fn run_into_hwc(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        relu: bool,
+        out: &mut Vec<f32>,
+    ) -> Result<Dims> {
+        let (n, _, h, w) = dims;
+        let shape = self.packed.shape;
+        let in_place = shape.kernel == 1
+            && shape.stride == 1
+            && (h * w) % LANES == 0
+            && !aliased(h * w)
+            && kernel(&shape, n, h, w) == Kernel::Direct;
+        if !in_place {
+            let mut chw = TURNED.with(|t| std::mem::take(&mut *t.borrow_mut()));
+            let got = self.run_into(x, dims, None, relu, &mut chw);
+            if let Ok((_, c, ho, wo)) = got {
+                out.resize(chw.len(), 0.0);
+                let image = c * ho * wo;
+                for (src, dst) in chw.chunks_exact(image).zip(out.chunks_exact_mut(image)) {
+                    crate::hwc::to_hwc_into(src, c, ho * wo, dst);
+                }
+            }
+            TURNED.with(|t| *t.borrow_mut() = chw);
+            return got;
+        }
+        note_call(shape, dims);
+        if dims.1 != shape.cin {
+            bail!(
+                "conv input has {} channels, the layer expects {}",
+                dims.1,
+                shape.cin
+            );
+        }
+        let call = Call {
+            x,
+            n,
+            h,
+            w,
+            plane: h * w,
+            residual: None,
+            relu,
+            hwc: true,
+        };
+        let len = check(&self.packed, call)?;
+        if out.len() != len {
+            out.clear();
+            out.resize(len, 0.0);
+        }
+        run(&self.packed, call, SyncPtr(out.as_mut_ptr()));
+        Ok((n, shape.cout, h, w))
+    }
+
     /// `relu?(conv(x) + bias + residual?)`; `x` (and the residual) must be f32 on the CPU.
     pub fn apply(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         let x = x.contiguous()?;
@@ -1571,6 +1681,7 @@ impl Fused<'_> {
             plane: h * w,
             residual: r,
             relu: self.relu,
+            hwc: false,
         };
         let out = forward_new(&self.conv.packed, call)?;
         Ok((CpuStorage::F32(out), out_shape))
@@ -1809,6 +1920,7 @@ mod tests {
             plane: h * w,
             residual: Some(&r),
             relu: true,
+            hwc: false,
         };
         check(&packed, call).unwrap();
         kernel(&packed, call, SyncPtr(got.as_mut_ptr()));
@@ -2033,6 +2145,62 @@ mod tests {
             assert!(conv
                 .run_into_planes(&x, dims, h * w - 1, None, true, &mut spaced)
                 .is_err());
+        }
+    }
+
+    /// The (h, w, C) output, written by the direct kernel's pieces or turned after the call,
+    /// is the (C, h, w) output turned, bit for bit; into one buffer reused from case to case.
+    #[test]
+    fn an_hwc_output_is_the_chw_output_turned() {
+        let mut rng = crate::rng::SplitMix64::new(9);
+        let mut hwc = vec![7.0; 5];
+        // (n, cin, cout, h, w): the `default` point map's shape and a smaller one with its
+        // last piece short (104 pixels: 64 + 40) and channels that fill no 8 × 8 block, in
+        // place; planes of 1024 floats (copied, not read in place), a width that is not whole
+        // vectors, and 3×3 layers, turned after the call.
+        for (n, cin, cout, h, w, k, relu) in [
+            (1, 32, 64, 80, 80, 1, false),
+            (2, 5, 13, 8, 13, 1, true),
+            (1, 3, 9, 32, 32, 1, false),
+            (1, 4, 6, 5, 7, 1, false),
+            (2, 6, 10, 9, 11, 3, true),
+        ] {
+            let shape = ConvShape {
+                cin,
+                cout,
+                kernel: k,
+                stride: 1,
+                pad: k / 2,
+            };
+            let mut rand = |len: usize| -> Vec<f32> {
+                (0..len).map(|_| rng.range(-1.0, 1.0) as f32).collect()
+            };
+            let (weight, bias) = (rand(cout * cin * k * k), rand(cout));
+            let x = rand(n * cin * h * w);
+            let conv = FusedConv {
+                packed: Arc::new(PackedConv::new(shape, &weight, Some(&bias))),
+            };
+            let dims = (n, cin, h, w);
+            let mut chw = Vec::new();
+            let want_dims = conv.run_into(&x, dims, None, relu, &mut chw).unwrap();
+            let got_dims = conv.run_into_hwc(&x, dims, relu, &mut hwc).unwrap();
+            assert_eq!(got_dims, want_dims);
+            let image = cout * h * w;
+            let want: Vec<u32> = chw
+                .chunks_exact(image)
+                .flat_map(|m| {
+                    (0..h * w).flat_map(move |p| (0..cout).map(move |c| m[c * h * w + p].to_bits()))
+                })
+                .collect();
+            let got: Vec<u32> = hwc.iter().map(|v| v.to_bits()).collect();
+            assert!(got == want, "{n} × {cin} → {cout} at {h}×{w}, {k}×{k}");
+            // A wrong input is an error, and the next call is right again.
+            assert!(conv.run_into_hwc(&x[1..], dims, relu, &mut hwc).is_err());
+            assert!(conv
+                .run_into_hwc(&x, (n, cin + 1, h, w), relu, &mut hwc)
+                .is_err());
+            conv.run_into_hwc(&x, dims, relu, &mut hwc).unwrap();
+            assert!(hwc.iter().map(|v| v.to_bits()).eq(want.iter().copied()));
         }
     }
 
