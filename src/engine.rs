@@ -148,8 +148,6 @@ struct Frame {
     /// How many entries of each chunk of [`CHUNK`] a filter on the pool kept (the newest sweep's
     /// points inside the region, then the unknown points).
     kept: Vec<usize>,
-    /// The thing branch as (h, w, C) (the network writes the point branch so itself).
-    thing_hwc: Vec<f32>,
     /// φ of every point (N × F).
     emb: Vec<f32>,
     assoc: Vec<Association>,
@@ -279,12 +277,12 @@ impl Session {
             clusters: Clusters::default(),
             attach: NoiseAttach::default(),
             frame: Frame::default(),
-            // The point map as (h, w, C), for the point embeddings: written so by its 1×1
-            // conv, it saved the turn after the network (0.376 ms of a frame, the median of 180
-            // frames on a 2-core Zen).
+            // The point and thing maps as (h, w, C), for their samplers: written so by their
+            // 1×1 convs, which saved the turn of the point map after the network (0.376 ms of
+            // a frame, the median of 180 frames on a 2-core Zen).
             ws: {
                 let mut ws = Workspace::default();
-                ws.point_hwc = true;
+                ws.hwc = true;
                 ws
             },
             pool: None,
@@ -401,7 +399,6 @@ impl Session {
 
         // 3. Decode: anchors → NMS → thing prototypes; stuff prototypes; point embeddings.
         let f = cfg.embedding_dim;
-        let (h, w) = cfg.feature_hw();
         let candidates = decode::anchors(
             cfg,
             &raw.detection,
@@ -410,8 +407,9 @@ impl Session {
         );
         let num_anchors = candidates.len();
         let anchors = decode::nms(candidates, inf.nms_iou_threshold);
-        crate::hwc::to_hwc(&raw.thing, f + 1, h * w, &mut self.frame.thing_hwc);
-        let thing_protos = decode::thing_prototypes(cfg, &self.frame.thing_hwc, &anchors);
+        // The thing and point maps come as (h, w, C) (the session's workspace asks for it).
+        debug_assert!(raw.hwc);
+        let thing_protos = decode::thing_prototypes(cfg, &raw.thing, &anchors);
         let stuff_protos: Vec<Prototype> = raw
             .stuff
             .chunks_exact(f + 1)
@@ -447,8 +445,6 @@ impl Session {
         );
         close_up(&mut fr.pts, CHUNK, &fr.kept);
         close_up(&mut fr.idx, CHUNK, &fr.kept);
-        // The point map comes as (h, w, C) (the session's workspace asks for it).
-        debug_assert!(raw.point_hwc);
         decode::point_embeddings(cfg, &raw.point, &fr.pts, &mut fr.emb);
         let t_dec = Instant::now();
 

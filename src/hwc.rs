@@ -1,24 +1,18 @@
 //! Channel-last layouts: a (C, h, w) map turned into (h, w, C), so that one pixel's channels
-//! are contiguous for the samplers of [`crate::decode`]. The thing map is turned after the
-//! network; the point map's 1×1 convolution writes its output so itself (see
-//! [`crate::network::conv::FusedConv::run_into_hwc`]), piece by piece while the piece is in
-//! cache.
+//! are contiguous for the samplers of [`crate::decode`]. The point and thing maps' 1×1
+//! convolutions write their outputs so themselves (see
+//! [`crate::network::conv::FusedConv::run_into_hwc`]), piece by piece while each piece is in
+//! cache; other layers are turned after the call.
 
 use rayon::prelude::*;
 
 /// Pixels per task of [`to_hwc`], and per piece of the convolution that writes (h, w, C).
 pub(crate) const HWC_PIXELS: usize = 64;
 
-/// Turn a (C, h, w) map into (h, w, C) in `out`, in tasks of [`HWC_PIXELS`] pixels on the
-/// pool (see [`piece`]). `paper`'s point map (512 channels of 256², 134 MB) took 32 ms on this
-/// 2-core Zen against 240 value by value, `default`'s (128 of 80²) 0.18 against 0.49 (a
-/// scratch bench, medians).
-pub fn to_hwc(chw: &[f32], c: usize, hw: usize, out: &mut Vec<f32>) {
-    out.resize(chw.len(), 0.0);
-    to_hwc_into(chw, c, hw, out);
-}
-
-/// [`to_hwc`] into a slice of the map's size.
+/// Turn a (C, h, w) map into (h, w, C) in `out`, of the map's size, in tasks of
+/// [`HWC_PIXELS`] pixels on the pool (see [`piece`]). `paper`'s point map (512 channels of
+/// 256², 134 MB) took 32 ms on this 2-core Zen against 240 value by value, `default`'s (128 of
+/// 80²) 0.18 against 0.49 (a scratch bench, medians).
 pub fn to_hwc_into(chw: &[f32], c: usize, hw: usize, out: &mut [f32]) {
     assert_eq!(
         chw.len(),
@@ -155,7 +149,8 @@ mod tests {
             (512, 150),
         ] {
             let chw: Vec<f32> = (0..c * hw).map(|i| i as f32).collect();
-            to_hwc(&chw, c, hw, &mut out);
+            out.resize(chw.len(), 7.0);
+            to_hwc_into(&chw, c, hw, &mut out);
             let want: Vec<f32> = (0..hw)
                 .flat_map(|p| (0..c).map(move |ch| (ch * hw + p) as f32))
                 .collect();

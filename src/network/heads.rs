@@ -159,16 +159,17 @@ impl EmbeddingHead {
     }
 
     /// Inference on borrowed buffers: the point, thing and stuff branches of `features` into
-    /// `ws.point` (in the layout `ws.point_hwc` asks for), `ws.thing` and `ws.stuff`
+    /// `ws.point` and `ws.thing` (in the layout `ws.hwc` asks for) and `ws.stuff`
     /// (N × S × (F+1)), and U into `ws.unknown`.
     pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
         let (src, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
-        if ws.point_hwc {
+        if ws.hwc {
             self.point.run_hwc(src, d, &mut ws.point)?;
+            self.thing.run_hwc(src, d, &mut ws.thing)?;
         } else {
             self.point.run(src, d, None, None, &mut ws.point)?;
+            self.thing.run(src, d, None, None, &mut ws.thing)?;
         }
-        self.thing.run(src, d, None, None, &mut ws.thing)?;
         // Stuff: global average pool of the features (summed in f64: a plane of the paper
         // preset has 65,536 values), then the linear map (y = W·x + b).
         let (n, c, h, w) = dims;

@@ -41,13 +41,13 @@ pub struct Workspace {
     head: [Vec<f32>; 2],
     /// (N, 7·things, h, w)
     pub detection: Vec<f32>,
-    /// (N, F·Z, h, w), channel `z·F + f`; (N, h, w, F·Z) where `point_hwc` is set
+    /// (N, F·Z, h, w), channel `z·F + f`; (N, h, w, F·Z) where `hwc` is set
     pub point: Vec<f32>,
-    /// Whether `point` is laid out (N, h, w, F·Z), each pixel's channels contiguous, as a
-    /// caller that samples it point by point wants it (see
+    /// Whether `point` and `thing` are laid out (N, h, w, C), each pixel's channels
+    /// contiguous, as a caller that samples them wants them (see
     /// [`conv::FusedConv::run_into_hwc`]); off by default.
-    pub point_hwc: bool,
-    /// (N, F+1, h, w)
+    pub hwc: bool,
+    /// (N, F+1, h, w); (N, h, w, F+1) where `hwc` is set
     pub thing: Vec<f32>,
     /// (N, S, F+1)
     pub stuff: Vec<f32>,
@@ -200,25 +200,22 @@ mod tests {
             if fold {
                 assert_eq!(buffers(&ws), before, "a buffer was reallocated");
             }
-            // The point map asked for as (N, h, w, C): the same values, each pixel's together.
-            let chw = ws.point.clone();
-            ws.point_hwc = true;
+            // The point and thing maps asked for as (N, h, w, C): the same values, each
+            // pixel's together.
+            let (point, thing) = (ws.point.clone(), ws.thing.clone());
+            ws.hwc = true;
             net.run(&input, dims, hw, &mut ws).unwrap();
-            let (c, fhw) = (chw.len() / n / fd_pixels(&want), fd_pixels(&want));
-            let mut turned = vec![0.0; chw.len()];
-            for (src, dst) in chw
-                .chunks_exact(c * fhw)
-                .zip(turned.chunks_exact_mut(c * fhw))
-            {
-                crate::hwc::to_hwc_into(src, c, fhw, dst);
+            let d = want.embedding.point.dims();
+            let pixels = d[2] * d[3];
+            for (chw, got) in [(&point, &ws.point), (&thing, &ws.thing)] {
+                let c = chw.len() / n / pixels;
+                let mut turned = vec![0.0; chw.len()];
+                let image = c * pixels;
+                for (src, dst) in chw.chunks_exact(image).zip(turned.chunks_exact_mut(image)) {
+                    crate::hwc::to_hwc_into(src, c, pixels, dst);
+                }
+                assert_eq!(got, &turned, "fold {fold}, n {n}, {c} channels");
             }
-            assert_eq!(ws.point, turned, "fold {fold}, n {n}");
         }
-    }
-
-    /// The pixels of a feature map of the heads.
-    fn fd_pixels(out: &NetworkOutput) -> usize {
-        let d = out.embedding.point.dims();
-        d[2] * d[3]
     }
 }
