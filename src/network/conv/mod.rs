@@ -11,12 +11,13 @@
 //! still in registers' reach. A 1×1 layer is one long row per image where its planes allow
 //! (stride 1 read in place; stride 2 with short output rows first sampled into such planes).
 //!
-//! Three kernels take over where they are faster (with AVX2; [`kernel`] picks): [`winograd4`]
-//! (Winograd's F(4×4, 3×3)) runs the 3×3 stride-1 layers; [`strided`], Winograd's minimal
+//! Three kernels take over where they are faster (with AVX2; `kernel` picks): `winograd4`
+//! (Winograd's F(4×4, 3×3)) runs the 3×3 stride-1 layers; `strided`, Winograd's minimal
 //! filtering split by even and odd samples, the 3×3 stride-2 layers with channels enough (both
-//! on [`strided`]'s tiling and [`winograd`]'s matrix products), except those of small maps
-//! whose output rows are not whole register tiles, which [`channels`] runs (its vectors run
-//! over output channels), as it runs the other such stride-2 layers.
+//! on `strided`'s tiling and `winograd`'s matrix products), except those of small maps whose
+//! output rows are not whole register tiles, which `channels` runs (its vectors run over output
+//! channels), as it runs the other such stride-2 layers (all four are private modules of
+//! `src/network/conv/`).
 //!
 //! Backward (training): the weight gradient is `dY · im2col(X)ᵀ` and the input gradient is
 //! `col2im(Wᵀ · dY)`, both on the `gemm` crate that candle itself uses for matmul.
