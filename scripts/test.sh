@@ -32,6 +32,8 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets --release -- -D warnings
+echo "== cargo doc -D warnings (the libraries' API docs, every link resolved)"
+RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --lib
 echo "== cargo build (the library and the osis command, for the C side)"
 cargo build --workspace --release
 echo "== cargo test"
