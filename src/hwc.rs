@@ -28,6 +28,15 @@ pub fn to_hwc_into(chw: &[f32], c: usize, hw: usize, out: &mut [f32]) {
         .for_each(|(task, dst)| piece(&chw[task * HWC_PIXELS..], hw, c, dst));
 }
 
+/// Each (C, h, w) image of `chw` turned into (h, w, C), into `out` (resized to the same size).
+pub fn images_to_hwc(chw: &[f32], c: usize, hw: usize, out: &mut Vec<f32>) {
+    out.resize(chw.len(), 0.0);
+    let image = (c * hw).max(1);
+    for (src, dst) in chw.chunks_exact(image).zip(out.chunks_exact_mut(image)) {
+        to_hwc_into(src, c, hw, dst);
+    }
+}
+
 /// The first `dst.len() / c` pixels of the `c` channel rows of `src`, which lie `stride` floats
 /// apart, into `dst` as (pixels, c). Where the CPU has AVX2, 16 pixels × 8 channels at a time as
 /// two 8 × 8 transposes in registers (each input cache line read whole), the channels and

@@ -164,8 +164,8 @@ impl EmbeddingHead {
     pub fn run(&self, features: &[f32], dims: Dims, ws: &mut Workspace) -> Result<()> {
         let (src, d) = run_trunk_into(&self.layers, features, dims, &mut ws.head)?;
         if ws.hwc {
-            self.point.run_hwc(src, d, &mut ws.point)?;
-            self.thing.run_hwc(src, d, &mut ws.thing)?;
+            self.point.run_hwc(src, d, &mut ws.point, &mut ws.turned)?;
+            self.thing.run_hwc(src, d, &mut ws.thing, &mut ws.turned)?;
         } else {
             self.point.run(src, d, None, None, &mut ws.point)?;
             self.thing.run(src, d, None, None, &mut ws.thing)?;

@@ -162,19 +162,21 @@ impl ConvBn {
     }
 
     /// [`Self::run`] (its own ReLU, no residual) with the output laid out (N, H, W, C), each
-    /// pixel's channels contiguous (see [`super::conv::FusedConv::run_into_hwc`]); the dims
-    /// returned are still (N, C, H, W).
-    pub fn run_hwc(&self, x: &[f32], dims: Dims, out: &mut Vec<f32>) -> Result<Dims> {
+    /// pixel's channels contiguous (see [`super::conv::FusedConv::run_into_hwc`]), through
+    /// `turned` (reused) where the layer does not write that layout itself; the dims returned
+    /// are still (N, C, H, W).
+    pub fn run_hwc(
+        &self,
+        x: &[f32],
+        dims: Dims,
+        out: &mut Vec<f32>,
+        turned: &mut Vec<f32>,
+    ) -> Result<Dims> {
         if let Some(f) = &self.fused {
-            return f.run_into_hwc(x, dims, self.relu, out);
+            return f.run_into_hwc(x, dims, self.relu, out, turned);
         }
-        let mut chw = Vec::new();
-        let d @ (_, c, h, w) = self.run(x, dims, None, None, &mut chw)?;
-        out.resize(chw.len(), 0.0);
-        let image = c * h * w;
-        for (src, dst) in chw.chunks_exact(image).zip(out.chunks_exact_mut(image)) {
-            crate::hwc::to_hwc_into(src, c, h * w, dst);
-        }
+        let d @ (_, c, h, w) = self.run(x, dims, None, None, turned)?;
+        crate::hwc::images_to_hwc(turned, c, h * w, out);
         Ok(d)
     }
 

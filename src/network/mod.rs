@@ -39,6 +39,9 @@ pub struct Workspace {
     up: [Vec<f32>; 2],
     /// The heads' trunks alternate between these.
     head: [Vec<f32>; 2],
+    /// A head's (N, C, h, w) output before it is turned into `point` or `thing`, where its
+    /// conv does not write (N, h, w, C) itself (see `hwc`).
+    turned: Vec<f32>,
     /// (N, 7·things, h, w)
     pub detection: Vec<f32>,
     /// (N, F·Z, h, w), channel `z·F + f`; (N, h, w, F·Z) where `hwc` is set

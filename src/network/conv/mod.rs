@@ -223,9 +223,6 @@ thread_local! {
     /// One piece of a (h, w, C) output, as cout rows of HWC_PIXELS, per worker (see
     /// [`FusedConv::run_into_hwc`]).
     static PIECE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-    /// A (C, h, w) output that is turned into (h, w, C) after the call, where the direct
-    /// kernel does not write that layout itself.
-    static TURNED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Geometry of the prepared input of one image: `[ci][phase][row][col]`.
@@ -1560,15 +1557,17 @@ impl FusedConv {
     /// pixel's channels contiguous (the returned dims are still (n, cout, ho, wo)). A 1×1
     /// stride-1 layer the direct kernel reads in place as one long row writes it so itself,
     /// each task's 64 pixels of every channel into a buffer in L1 and then turned into the
-    /// output's pixels; any other layer runs as usual and its output is turned after. The
-    /// `default` point map (32 → 64 channels at 80²): turned after the call, the turn took
-    /// 0.376 ms of a frame on this 2-core Zen (the median of 180 frames).
+    /// output's pixels; any other layer runs as usual into `turned` (the caller's, reused),
+    /// and its output is turned after. The `default` point map (32 → 64 channels at 80²):
+    /// turned after the call, the turn took 0.376 ms of a frame on this 2-core Zen (the
+    /// median of 180 frames).
     pub fn run_into_hwc(
         &self,
         x: &[f32],
         dims: Dims,
         relu: bool,
         out: &mut Vec<f32>,
+        turned: &mut Vec<f32>,
     ) -> Result<Dims> {
         let (n, _, h, w) = dims;
         let shape = self.packed.shape;
@@ -1578,17 +1577,9 @@ impl FusedConv {
             && !aliased(h * w)
             && kernel(&shape, n, h, w) == Kernel::Direct;
         if !in_place {
-            let mut chw = TURNED.with(|t| std::mem::take(&mut *t.borrow_mut()));
-            let got = self.run_into(x, dims, None, relu, &mut chw);
-            if let Ok((_, c, ho, wo)) = got {
-                out.resize(chw.len(), 0.0);
-                let image = c * ho * wo;
-                for (src, dst) in chw.chunks_exact(image).zip(out.chunks_exact_mut(image)) {
-                    crate::hwc::to_hwc_into(src, c, ho * wo, dst);
-                }
-            }
-            TURNED.with(|t| *t.borrow_mut() = chw);
-            return got;
+            let got @ (_, c, ho, wo) = self.run_into(x, dims, None, relu, turned)?;
+            crate::hwc::images_to_hwc(turned, c, ho * wo, out);
+            return Ok(got);
         }
         note_call(shape, dims);
         if dims.1 != shape.cin {
@@ -2154,7 +2145,7 @@ mod tests {
     #[test]
     fn an_hwc_output_is_the_chw_output_turned() {
         let mut rng = crate::rng::SplitMix64::new(9);
-        let mut hwc = vec![7.0; 5];
+        let (mut hwc, mut turned) = (vec![7.0; 5], Vec::new());
         // (n, cin, cout, h, w): the `default` point map's shape and a smaller one with its
         // last piece short (104 pixels: 64 + 40) and channels that fill no 8 × 8 block, in
         // place; planes of 1024 floats (copied, not read in place), a width that is not whole
@@ -2184,7 +2175,9 @@ mod tests {
             let dims = (n, cin, h, w);
             let mut chw = Vec::new();
             let want_dims = conv.run_into(&x, dims, None, relu, &mut chw).unwrap();
-            let got_dims = conv.run_into_hwc(&x, dims, relu, &mut hwc).unwrap();
+            let got_dims = conv
+                .run_into_hwc(&x, dims, relu, &mut hwc, &mut turned)
+                .unwrap();
             assert_eq!(got_dims, want_dims);
             let image = cout * h * w;
             let want: Vec<u32> = chw
@@ -2196,11 +2189,14 @@ mod tests {
             let got: Vec<u32> = hwc.iter().map(|v| v.to_bits()).collect();
             assert!(got == want, "{n} × {cin} → {cout} at {h}×{w}, {k}×{k}");
             // A wrong input is an error, and the next call is right again.
-            assert!(conv.run_into_hwc(&x[1..], dims, relu, &mut hwc).is_err());
             assert!(conv
-                .run_into_hwc(&x, (n, cin + 1, h, w), relu, &mut hwc)
+                .run_into_hwc(&x[1..], dims, relu, &mut hwc, &mut turned)
                 .is_err());
-            conv.run_into_hwc(&x, dims, relu, &mut hwc).unwrap();
+            assert!(conv
+                .run_into_hwc(&x, (n, cin + 1, h, w), relu, &mut hwc, &mut turned)
+                .is_err());
+            conv.run_into_hwc(&x, dims, relu, &mut hwc, &mut turned)
+                .unwrap();
             assert!(hwc.iter().map(|v| v.to_bits()).eq(want.iter().copied()));
         }
     }
