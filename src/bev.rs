@@ -323,8 +323,8 @@ pub fn voxelize(cfg: &ModelConfig, sweeps: &[(&[[f32; 3]], Pose)], out: &mut [f3
 }
 
 /// A stream's BEV input, kept from frame to frame with the row pieces its last fill wrote
-/// (see `Dst` in `src/bev.rs`), so that a fill zeroes those only instead of the whole input (9.8 MB for
-/// `default`). On a Sim4D `rare` sequence's frames, both ways in one process frame by frame in
+/// (see `Dst` in `src/bev.rs`), so that a fill zeroes those only instead of the whole input
+/// (9.8 MB for `default`). On a Sim4D `rare` sequence's frames, both ways in one process frame by frame in
 /// turn, medians of 45 frames in three runs: 3.52–3.53 ms against 4.09–4.12 with every piece
 /// zeroed.
 #[derive(Debug, Default)]

@@ -277,9 +277,8 @@ impl Session {
             clusters: Clusters::default(),
             attach: NoiseAttach::default(),
             frame: Frame::default(),
-            // The point and thing maps as (h, w, C), for their samplers: written so by their
-            // 1×1 convs, which saved the turn of the point map after the network (0.376 ms of
-            // a frame, the median of 180 frames on a 2-core Zen).
+            // The point and thing maps as (h, w, C), for their samplers, written so by their
+            // 1×1 convs (see `FusedConv::run_into_hwc`).
             ws: {
                 let mut ws = Workspace::default();
                 ws.hwc = true;

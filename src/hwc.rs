@@ -6,14 +6,14 @@
 
 use rayon::prelude::*;
 
-/// Pixels per task of [`to_hwc`], and per piece of the convolution that writes (h, w, C).
+/// Pixels per task of [`to_hwc_into`], and per piece of the convolution that writes (h, w, C).
 pub(crate) const HWC_PIXELS: usize = 64;
 
 /// Turn a (C, h, w) map into (h, w, C) in `out`, of the map's size, in tasks of
 /// [`HWC_PIXELS`] pixels on the pool (see [`piece`]). `paper`'s point map (512 channels of
 /// 256², 134 MB) took 32 ms on this 2-core Zen against 240 value by value, `default`'s (128 of
 /// 80²) 0.18 against 0.49 (a scratch bench, medians).
-pub fn to_hwc_into(chw: &[f32], c: usize, hw: usize, out: &mut [f32]) {
+fn to_hwc_into(chw: &[f32], c: usize, hw: usize, out: &mut [f32]) {
     assert_eq!(
         chw.len(),
         c * hw,

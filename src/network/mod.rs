@@ -212,11 +212,8 @@ mod tests {
             let pixels = d[2] * d[3];
             for (chw, got) in [(&point, &ws.point), (&thing, &ws.thing)] {
                 let c = chw.len() / n / pixels;
-                let mut turned = vec![0.0; chw.len()];
-                let image = c * pixels;
-                for (src, dst) in chw.chunks_exact(image).zip(turned.chunks_exact_mut(image)) {
-                    crate::hwc::to_hwc_into(src, c, pixels, dst);
-                }
+                let mut turned = Vec::new();
+                crate::hwc::images_to_hwc(chw, c, pixels, &mut turned);
                 assert_eq!(got, &turned, "fold {fold}, n {n}, {c} channels");
             }
         }

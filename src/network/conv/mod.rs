@@ -716,6 +716,10 @@ fn run(packed: &PackedConv, call: Call, out: SyncPtr) {
         SCRATCH.with(|s| *s.borrow_mut() = buf);
     };
     let kernel = kernel(&packed.shape, call.n, call.h, call.w);
+    assert!(
+        !call.hwc || kernel == Kernel::Direct,
+        "only the direct kernel writes (h, w, C)"
+    );
     // Planes spaced apart are read as they lie by the strided kernel and the direct kernel's
     // bands (which copy their rows anyway); for the others they are closed up first.
     let spaced = call.plane != call.h * call.w;
@@ -902,6 +906,10 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
         .collect();
     let taps = shape.taps();
     let res = residual.map_or(std::ptr::null(), <[f32]>::as_ptr) as usize;
+    assert!(
+        !call.hwc || (prep.direct && ho == 1 && res == 0),
+        "a (h, w, C) output only of a flattened image read in place, without a residual"
+    );
     // Loop order over a row's tiles. Tiles outer, channel blocks inner: the tile's input
     // (cin × k rows × 18 floats) stays in L1 while the packed weights stream from L2, which
     // suits few output channels (the stem's 32). Blocks outer, tiles inner: a block's weights
@@ -988,10 +996,6 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
         const PIECE_TILES: usize = HWC_PIXELS / (NV * LANES);
         let chunk = if ho == 1 { PIECE_TILES } else { tiles.len() };
         let pieces = tiles.len().div_ceil(chunk);
-        assert!(
-            !call.hwc || (ho == 1 && res == 0),
-            "a (h, w, C) output only of a flattened image, without a residual"
-        );
         (0..n * ho * pieces).into_par_iter().for_each(|t| {
             let (r, c) = (t / pieces, t % pieces);
             let (img, y) = (r / ho, r % ho);
