@@ -66,9 +66,13 @@ fn peak_rss_mb() -> f64 {
 
 struct Row {
     preset: String,
-    /// Median count and MiB of blocks ≥ 1 MiB that one `segment` allocates.
+    /// Median count and MiB of blocks ≥ 1 MiB that one `segment` allocates; the timed frames
+    /// that allocated any (a reused buffer growing to a frame larger than those before), and
+    /// their MiB in all.
     large_allocs: f64,
     large_alloc_mb: f64,
+    frames_allocating: usize,
+    large_alloc_mb_total: f64,
     /// Frames per second of one session, and of `sessions` sessions together.
     fps: f64,
     parallel_fps: Option<(usize, f64)>,
@@ -192,6 +196,8 @@ fn bench_model(model: Arc<Model>, args: &Args, iterations: usize) -> osis::Resul
         preset: cfg.name.clone(),
         large_allocs: median(allocs.iter().map(|a| a.0).collect()),
         large_alloc_mb: median(allocs.iter().map(|a| a.1).collect()),
+        frames_allocating: allocs.iter().filter(|a| a.0 > 0.0).count(),
+        large_alloc_mb_total: allocs.iter().map(|a| a.1).sum(),
         fps,
         parallel_fps,
         points: n_points,
@@ -281,8 +287,15 @@ pub fn run(args: Args) -> osis::Result<()> {
     println!("(median milliseconds per stage; {threads} threads; peak MB is the process's peak RSS so far)");
     for r in &rows {
         print!(
-            "{}: {:.0} blocks ≥ 1 MiB ({:.1} MiB) allocated per frame; {:.1} frames/s",
-            r.preset, r.large_allocs, r.large_alloc_mb, r.fps
+            "{}: {:.0} blocks ≥ 1 MiB ({:.1} MiB) allocated per frame (the median; {} of {} \
+             frames grew a buffer, {:.1} MiB in all); {:.1} frames/s",
+            r.preset,
+            r.large_allocs,
+            r.large_alloc_mb,
+            r.frames_allocating,
+            r.iterations,
+            r.large_alloc_mb_total,
+            r.fps
         );
         match r.parallel_fps {
             Some((n, fps)) => println!("; {n} sessions at once: {fps:.1} frames/s together"),
@@ -299,7 +312,9 @@ pub fn run(args: Args) -> osis::Result<()> {
                 "voxelize_ms": t.voxelize_ms, "network_ms": t.network_ms, "decode_ms": t.decode_ms,
                 "associate_ms": t.associate_ms, "cluster_ms": t.cluster_ms, "total_ms": t.total_ms,
                 "peak_rss_mb": r.peak_rss_mb, "large_allocs_per_frame": r.large_allocs,
-                "large_alloc_mb_per_frame": r.large_alloc_mb, "fps": r.fps,
+                "large_alloc_mb_per_frame": r.large_alloc_mb,
+                "frames_allocating": r.frames_allocating,
+                "large_alloc_mb_total": r.large_alloc_mb_total, "fps": r.fps,
                 "sessions": r.parallel_fps.map_or(1, |p| p.0),
                 "parallel_fps": r.parallel_fps.map(|p| p.1),
             })
