@@ -869,6 +869,12 @@ unsafe fn even_samples_avx2(src: *const f32, out: *mut f32, blocks: usize) {
 
 /// [`forward`] on the direct kernel, for any supported shape: `packed`'s weights as a layer of
 /// `shape` (its own, or the stride-1 view of [`sampled_1x1`]).
+/// Whether the direct kernel reads a layer's h × w input in place as one long row per image:
+/// a 1×1 stride-1 layer on planes of whole vectors that are not 4K-aliased.
+fn one_long_row(shape: &ConvShape, h: usize, w: usize) -> bool {
+    shape.kernel == 1 && shape.stride == 1 && (h * w) % LANES == 0 && !aliased(h * w)
+}
+
 fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
     let Call {
         x,
@@ -882,12 +888,11 @@ fn direct(packed: &PackedConv, shape: ConvShape, call: Call, dst: SyncPtr) {
     let (cin, cout) = (shape.cin, shape.cout);
     // A 1×1 stride-1 layer read in place is one long row per image, so no vector is wasted on
     // the end of each row (a third of a 20 × 20 map's lanes were); tasks split that row.
-    let (h, w) =
-        if shape.kernel == 1 && shape.stride == 1 && (h * w) % LANES == 0 && !aliased(h * w) {
-            (1, h * w)
-        } else {
-            (h, w)
-        };
+    let (h, w) = if one_long_row(&shape, h, w) {
+        (1, h * w)
+    } else {
+        (h, w)
+    };
     let (ho, wo) = shape.out_hw(h, w).expect("checked by forward");
     let prep = Prep::new(&shape, h, w, ho, wo);
     let vectors = wo.div_ceil(LANES);
@@ -1538,6 +1543,16 @@ impl FusedConv {
         relu: bool,
         out: &mut Vec<f32>,
     ) -> Result<Dims> {
+        let (n, _, h, w) = dims;
+        let out_dims = self.sized_output(dims, out)?;
+        forward(&self.packed, x, n, (h, w), plane, residual, relu, out)?;
+        Ok(out_dims)
+    }
+
+    /// A call's start: the call noted (see [`record`]), its channels checked, and `out`
+    /// resized to its output (kept where it has that size already, so nothing is zeroed).
+    /// Returns the output's dims.
+    fn sized_output(&self, dims: Dims, out: &mut Vec<f32>) -> Result<Dims> {
         let (n, c, h, w) = dims;
         let shape = self.packed.shape;
         note_call(shape, dims);
@@ -1553,7 +1568,6 @@ impl FusedConv {
             out.clear();
             out.resize(len, 0.0);
         }
-        forward(&self.packed, x, n, (h, w), plane, residual, relu, out)?;
         Ok((n, shape.cout, ho, wo))
     }
 
@@ -1575,24 +1589,12 @@ impl FusedConv {
     ) -> Result<Dims> {
         let (n, _, h, w) = dims;
         let shape = self.packed.shape;
-        let in_place = shape.kernel == 1
-            && shape.stride == 1
-            && (h * w) % LANES == 0
-            && !aliased(h * w)
-            && kernel(&shape, n, h, w) == Kernel::Direct;
-        if !in_place {
+        if !(one_long_row(&shape, h, w) && kernel(&shape, n, h, w) == Kernel::Direct) {
             let got @ (_, c, ho, wo) = self.run_into(x, dims, None, relu, turned)?;
             crate::hwc::images_to_hwc(turned, c, ho * wo, out);
             return Ok(got);
         }
-        note_call(shape, dims);
-        if dims.1 != shape.cin {
-            bail!(
-                "conv input has {} channels, the layer expects {}",
-                dims.1,
-                shape.cin
-            );
-        }
+        let out_dims = self.sized_output(dims, out)?;
         let call = Call {
             x,
             n,
@@ -1603,13 +1605,9 @@ impl FusedConv {
             relu,
             hwc: true,
         };
-        let len = check(&self.packed, call)?;
-        if out.len() != len {
-            out.clear();
-            out.resize(len, 0.0);
-        }
+        check(&self.packed, call)?;
         run(&self.packed, call, SyncPtr(out.as_mut_ptr()));
-        Ok((n, shape.cout, h, w))
+        Ok(out_dims)
     }
 
     /// `relu?(conv(x) + bias + residual?)`; `x` (and the residual) must be f32 on the CPU.
